@@ -1,0 +1,54 @@
+# ipao: the study in two commands.
+#   make reproduce   the whole study (P101, P111, P114; 500 scenarios)  -> results/
+#   make test        the test suite
+# Both create .venv and install ipao on first use.
+
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+IPAO   := $(BIN)/ipao
+STAMP  := $(VENV)/.installed
+export OPENBLAS_NUM_THREADS := 1
+export MKL_NUM_THREADS := 1
+export MPLBACKEND := Agg
+
+PHANTOMS ?= P101 P111 P114
+WORKERS  ?= 2
+
+.PHONY: all install test reproduce reproduce-quick bench lint clean help
+
+help:
+	@echo "make reproduce        run the whole study (generate, optimize, evaluate, report)"
+	@echo "make reproduce-quick  the same on the tiny phantom with few scenarios (minutes)"
+	@echo "make test             run the test suite"
+	@echo "make bench            solver and replay benchmarks -> results/bench.json"
+	@echo "make lint             ruff"
+	@echo "make clean            remove generated data, caches and the virtual environment"
+
+$(STAMP): pyproject.toml
+	@test -d $(VENV) || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev,cluster]'
+	@touch $(STAMP)
+
+install: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+reproduce: $(STAMP)
+	$(BIN)/python -m ipao.reproduce --phantoms $(PHANTOMS) --workers $(WORKERS)
+
+reproduce-quick: $(STAMP)
+	$(BIN)/python -m ipao.reproduce --quick --workers $(WORKERS)
+
+bench: $(STAMP)
+	$(IPAO) bench
+
+lint: $(STAMP)
+	$(BIN)/ruff check pipeline cli tests
+
+clean:
+	rm -rf data/*.h5 data/.*.tmp .pytest_cache .ruff_cache build *.egg-info results/tiny results/quick
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +
+	rm -rf $(VENV)

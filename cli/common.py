@@ -1,0 +1,39 @@
+"""Shared pieces of the command-line interface: one-line errors, exit code 2."""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+from collections.abc import Callable
+
+import typer
+
+from ipao.errors import IpaoError
+
+EXIT_USAGE = 2
+
+
+def fail(message: str) -> None:
+    """Print ``error: message`` on stderr and exit with status 2."""
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(EXIT_USAGE)
+
+
+def user_errors(fn: Callable) -> Callable:
+    """Turn :class:`IpaoError` (and a few OS errors) into one line and exit code 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+        try:
+            return fn(*args, **kwargs)
+        except IpaoError as exc:
+            fail(str(exc))
+        except PermissionError as exc:
+            fail(f"{exc.filename}: permission denied")
+        except KeyboardInterrupt:
+            typer.echo("interrupted", err=True)
+            sys.exit(130)
+
+    return wrapper

@@ -1,0 +1,60 @@
+"""``ipao scenarios``: sample breathing scenarios and write their cycles to CSV."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import typer
+
+from ipao.cli.common import user_errors as _user_errors
+from ipao.config import DEFAULT_EXPERIMENT, load_experiment_config, load_phantom_config
+from ipao.errors import IpaoError
+from ipao.motion import CycleSampler
+from ipao.table_io import write_csv_atomic
+
+
+@_user_errors
+def scenarios(
+    phantom: str = typer.Option(..., "--phantom", "-p", help="Phantom name (P101, P111, P114, tiny) or a phantom TOML file."),
+    n: int = typer.Option(500, "-n", "--scenarios", help="Number of scenarios to sample."),
+    seed: int = typer.Option(None, "--seed", help="Base seed (default: the experiment's evaluation seed)."),
+    fields: int = typer.Option(3, "--fields", help="Number of treatment fields (each starts at a fresh cycle)."),
+    duration_s: float = typer.Option(120.0, "--duration", help="Signal length to cover per field, s."),
+    out: Path = typer.Option(..., "--out", "-o", help="CSV file to write (scenario, field, cycle, A, n, tau_s, start_s)."),
+    config: Path = typer.Option(DEFAULT_EXPERIMENT, "--config", help="Experiment configuration (TOML)."),
+) -> None:
+    """Sample breathing scenarios from the Lujan model and write every cycle to CSV.
+
+    Each cycle has amplitude A ~ N(1, 0.05) truncated at +-2 sd, period tau ~ N(mu_tau, sigma_tau)
+    of the phantom truncated at +-2 sd, and shape n uniform on {1, 2, 3}. The same seed always
+    gives the same cycles.
+    """
+    if n < 1:
+        raise IpaoError(f"--scenarios must be >= 1, got {n}")
+    if fields < 1:
+        raise IpaoError(f"--fields must be >= 1, got {fields}")
+    if not (duration_s > 0 and np.isfinite(duration_s)):
+        raise IpaoError(f"--duration must be > 0 s, got {duration_s}")
+    if seed is not None and seed < 0:
+        raise IpaoError(f"--seed must be >= 0, got {seed}")
+    exp = load_experiment_config(config)
+    pc = load_phantom_config(phantom)
+    seed = exp.seeds.evaluation if seed is None else seed
+    sampler = CycleSampler(pc.patient.mean_period_s, pc.patient.sd_period_s, exp.breathing, seed, pc.name)
+    cover = np.full(fields, 1000.0 * duration_s)
+    cols: dict[str, list] = {}
+    for i in range(n):
+        table = sampler.scenario(i, cover).cycle_table()
+        table = {"scenario": np.full(table["field"].size, i), **table}
+        for k, v in table.items():
+            cols.setdefault(k, []).append(v)
+    data = {k: np.concatenate(v) for k, v in cols.items()}
+    write_csv_atomic(out, data, header_comment=f"ipao scenarios phantom={pc.name} seed={seed} n={n}")
+    tau = data["tau_s"]
+    counts = {int(k): int((data["n"] == k).sum()) for k in exp.breathing.shape_n}
+    typer.echo(f"{n} scenarios x {fields} fields, {tau.size} cycles -> {out}")
+    typer.echo(f"period: mean {tau.mean():.3f} s, sd {tau.std(ddof=1):.3f} s "
+               f"(phantom mu_tau {pc.patient.mean_period_s} s, sigma_tau {pc.patient.sd_period_s} s)")
+    typer.echo(f"amplitude: mean {data['A'].mean():.4f}, sd {data['A'].std(ddof=1):.4f}; "
+               "n counts: " + ", ".join(f"n={k}: {v}" for k, v in counts.items()))

@@ -1,0 +1,157 @@
+"""Spot delivery order and the Pfeiler et al. (2018) delivery-time model (method.md section 4).
+
+Spots are delivered field by field; within a field energy layer by energy layer from the highest
+energy down; within a layer along a serpentine raster whose rows run along the fast scanning
+direction y. Times between spot starts:
+
+    t_{k+1} = t_k + alpha(x_k) x_k + beta_k + gamma_k
+
+Each field starts at t = 0 of its own breathing signal (a fresh cycle start), so start times are
+returned relative to the start of the spot's field.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ipao.config import TimingModel
+
+#: Spots whose z differ by less than this (cm) are one raster row.
+ROW_TOLERANCE_CM = 1e-3
+
+
+def delivery_order(field: np.ndarray, energy_mev: np.ndarray, y_cm: np.ndarray,
+                   z_cm: np.ndarray) -> np.ndarray:
+    """Permutation that puts spots in delivery order.
+
+    Parameters
+    ----------
+    field : (n,) int
+        Field (beam) index of each spot; fields are delivered in increasing index.
+    energy_mev : (n,) float
+        Spot energy; layers are delivered from the highest energy down.
+    y_cm, z_cm : (n,) float
+        Beam's-eye-view position; rows of constant z are scanned along y, in increasing z,
+        alternating direction from row to row (serpentine), starting with increasing y in every
+        layer.
+
+    Returns
+    -------
+    order : (n,) int64
+        ``spots[order]`` is in delivery order.
+    """
+    field = np.asarray(field)
+    energy = np.asarray(energy_mev, dtype=float)
+    y = np.asarray(y_cm, dtype=float)
+    z = np.asarray(z_cm, dtype=float)
+    row = np.round(z / ROW_TOLERANCE_CM).astype(np.int64)
+    # rank rows within each (field, energy) layer so the serpentine direction alternates per row
+    layer_key = np.lexsort((-energy, field))
+    order = np.empty(0, dtype=np.int64)
+    pieces = []
+    fe = np.stack([field[layer_key], energy[layer_key]], axis=1)
+    boundaries = np.flatnonzero(np.any(np.diff(fe, axis=0) != 0, axis=1)) + 1
+    for members in np.split(layer_key, boundaries):
+        rows = row[members]
+        unique_rows = np.unique(rows)
+        rank = np.searchsorted(unique_rows, rows)
+        direction = np.where(rank % 2 == 0, 1.0, -1.0)
+        sub = np.lexsort((direction * y[members], rank))
+        pieces.append(members[sub])
+    if pieces:
+        order = np.concatenate(pieces)
+    return order
+
+
+def layer_ends(layer: np.ndarray) -> np.ndarray:
+    """Boolean (n,) mask of spots that are the last of their energy layer."""
+    layer = np.asarray(layer)
+    end = np.ones(layer.shape, dtype=bool)
+    end[:-1] = layer[1:] != layer[:-1]
+    return end
+
+
+def layer_slices(layer: np.ndarray) -> list[slice]:
+    """Contiguous ``slice`` of spot indices of every energy layer, in delivery order."""
+    layer = np.asarray(layer)
+    starts = np.flatnonzero(np.r_[True, layer[1:] != layer[:-1]])
+    stops = np.r_[starts[1:], layer.size]
+    return [slice(int(a), int(b)) for a, b in zip(starts, stops, strict=True)]
+
+
+def dose_rate_ms_per_mu(weights: np.ndarray, timing: TimingModel) -> np.ndarray:
+    """alpha(x) = a / (x + b)^c + d, ms per MU, for weights x in MU."""
+    x = np.asarray(weights, dtype=float)
+    return timing.dose_rate_a / (x + timing.dose_rate_b) ** timing.dose_rate_c + timing.dose_rate_d
+
+
+def scan_times_ms(y_cm: np.ndarray, z_cm: np.ndarray, timing: TimingModel) -> np.ndarray:
+    """beta_k for moving from spot k to k+1 within a layer, ms, shape (n-1,).
+
+    beta = max(beta_y(|dy|), beta_z(|dz|)) with beta_y = slope_y |dy| + offset_y and beta_z likewise.
+    """
+    dy = np.abs(np.diff(np.asarray(y_cm, dtype=float)))
+    dz = np.abs(np.diff(np.asarray(z_cm, dtype=float)))
+    return np.maximum(timing.scan_y_slope * dy + timing.scan_y_offset,
+                      timing.scan_z_slope * dz + timing.scan_z_offset)
+
+
+def spot_intervals_ms(weights: np.ndarray, field: np.ndarray, layer: np.ndarray, y_cm: np.ndarray,
+                      z_cm: np.ndarray, timing: TimingModel) -> np.ndarray:
+    """Time from the start of spot k to the start of spot k+1, ms, shape (n,).
+
+    ``alpha(x_k) x_k + beta_k + gamma_k``; beta only within a layer, gamma (energy switch) after the
+    last spot of a layer. The entry of a field's last spot is its irradiation time plus gamma
+    (the field ends there; the next field restarts at t = 0).
+    """
+    x = np.asarray(weights, dtype=float)
+    n = x.size
+    interval = dose_rate_ms_per_mu(x, timing) * x
+    ends = layer_ends(layer)
+    beta = np.zeros(n)
+    if n > 1:
+        beta[:-1] = scan_times_ms(y_cm, z_cm, timing)
+    interval += np.where(ends, timing.energy_switch_ms, beta)
+    return interval
+
+
+def spot_start_times(weights: np.ndarray, field: np.ndarray, layer: np.ndarray,
+                     y_cm: np.ndarray, z_cm: np.ndarray, timing: TimingModel) -> np.ndarray:
+    """Start time of every spot relative to the start of its field, ms, shape (n,).
+
+    Parameters
+    ----------
+    weights : (n,) float
+        Spot weights, MU, in delivery order.
+    field, layer : (n,) int
+        Field index and global energy-layer index of each spot (delivery order).
+    y_cm, z_cm : (n,) float
+        Beam's-eye-view spot positions, cm.
+    timing : TimingModel
+        Delivery-time model parameters.
+    """
+    interval = spot_intervals_ms(weights, field, layer, y_cm, z_cm, timing)
+    field = np.asarray(field)
+    starts = np.zeros(interval.size)
+    if interval.size == 0:
+        return starts
+    cum = np.concatenate([[0.0], np.cumsum(interval[:-1])])
+    first = np.flatnonzero(np.r_[True, field[1:] != field[:-1]])
+    offset = np.repeat(cum[first], np.diff(np.r_[first, field.size]))
+    return cum - offset
+
+
+def field_durations_ms(weights: np.ndarray, field: np.ndarray, layer: np.ndarray,
+                       y_cm: np.ndarray, z_cm: np.ndarray, timing: TimingModel) -> np.ndarray:
+    """Beam-on-to-last-spot-end duration of each field, ms, shape (n_fields,).
+
+    The end of a field is the end of its last spot's irradiation (no trailing energy switch).
+    """
+    x = np.asarray(weights, dtype=float)
+    start = spot_start_times(x, field, layer, y_cm, z_cm, timing)
+    end = start + dose_rate_ms_per_mu(x, timing) * x
+    field = np.asarray(field)
+    n_fields = int(field.max()) + 1 if field.size else 0
+    out = np.zeros(n_fields)
+    np.maximum.at(out, field, end)
+    return out

@@ -1,0 +1,149 @@
+"""``make reproduce``: the whole study, stage by stage, skipping stages whose inputs are unchanged.
+
+    python -m ipao.reproduce [--quick] [--phantoms P101 P111 P114] [--workers 2]
+
+Stages: generate -> optimize -> evaluate (study predictor, plus oracle and adaptive-period
+ablations of IPAO) -> report. Each stage runs as an ``ipao`` sub-process; a stage is skipped when a
+stamp file records the same fingerprint of its inputs (configuration files, input data files, the
+command line and the ipao source). A stage not yet available in this version is reported as
+missing, not faked.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+STAMPS = ROOT / ".stamps"
+
+
+@dataclass
+class Stage:
+    name: str
+    module: str  # ipao.cli.<module> must exist for the stage to run
+    argv: list[str]
+    inputs: list[Path] = field(default_factory=list)
+    outputs: list[Path] = field(default_factory=list)
+
+
+def _source_fingerprint() -> str:
+    h = hashlib.sha256()
+    for folder in ("pipeline", "cli"):
+        for p in sorted((ROOT / folder).rglob("*.py")):
+            h.update(p.relative_to(ROOT).as_posix().encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def _file_fingerprint(p: Path) -> str:
+    if not p.exists():
+        return f"{p}:missing"
+    if p.is_dir():
+        return f"{p}:dir"
+    st = p.stat()
+    if st.st_size < 5_000_000:
+        return f"{p}:{hashlib.sha256(p.read_bytes()).hexdigest()}"
+    return f"{p}:{st.st_size}:{st.st_mtime_ns}"
+
+
+def fingerprint(stage: Stage, source: str) -> str:
+    h = hashlib.sha256()
+    h.update(json.dumps(stage.argv).encode())
+    h.update(source.encode())
+    for p in stage.inputs:
+        h.update(_file_fingerprint(p).encode())
+    return h.hexdigest()
+
+
+def available(module: str) -> bool:
+    return importlib.util.find_spec(f"ipao.cli.{module}") is not None
+
+
+def plan_stages(phantoms: list[str], quick: bool, workers: int) -> list[Stage]:
+    data = ROOT / "data"
+    exp = data / "experiment.toml"
+    results = ROOT / ("results/quick" if quick else "results")
+    stages: list[Stage] = []
+    scen = ["--scenarios", "8"] if quick else []
+    budget = ["--budget", "study"]
+    for ph in phantoms:
+        h5 = data / f"{ph}.h5"
+        cfg = data / "phantoms" / f"{ph}.toml"
+        stages.append(Stage(f"generate {ph}", "generate",
+                            ["generate", "--phantom", ph, "--out", str(data)],
+                            [cfg, data / "beam_model.toml"], [h5]))
+        stages.append(Stage(f"optimize {ph}", "optimize",
+                            ["optimize", str(h5), "--method", "all", *budget, "--config", str(exp)],
+                            [h5, exp], [h5]))
+        for pred in ("study", "oracle", "adaptive-period"):
+            methods = "4dro,ipo,ipro,ipao" if pred == "study" else "ipao"
+            stages.append(Stage(f"evaluate {ph} ({pred})", "evaluate",
+                                ["evaluate", str(h5), "--methods", methods, "--predictor", pred,
+                                 "--workers", str(workers), "--out", str(results / ph), *scen],
+                                [h5, exp], [results / ph]))
+    stages.append(Stage("report", "report", ["report", str(results)],
+                        [results / ph for ph in phantoms], [results]))
+    return stages
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m ipao.reproduce", description=__doc__.splitlines()[0])
+    ap.add_argument("--phantoms", nargs="+", default=["P101", "P111", "P114"])
+    ap.add_argument("--quick", action="store_true", help="tiny phantom, few scenarios")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--force", action="store_true", help="re-run every stage")
+    args = ap.parse_args(argv)
+    phantoms = ["tiny"] if args.quick else args.phantoms
+    stages = plan_stages(phantoms, args.quick, args.workers)
+    STAMPS.mkdir(exist_ok=True)
+    source = _source_fingerprint()
+    timings: list[tuple[str, str, float]] = []
+    missing: list[str] = []
+    ipao = [sys.executable, "-m", "ipao.cli.main"]
+    t_all = time.perf_counter()
+    for st in stages:
+        if not available(st.module):
+            missing.append(st.name)
+            timings.append((st.name, "missing (not implemented in this version)", 0.0))
+            continue
+        stamp = STAMPS / (hashlib.sha1(st.name.encode()).hexdigest()[:12] + ".json")
+        fp = fingerprint(st, source)
+        if not args.force and stamp.exists() and json.loads(stamp.read_text()).get("fingerprint") == fp \
+                and all(p.exists() for p in st.outputs):
+            timings.append((st.name, "skipped (inputs unchanged)", 0.0))
+            print(f"== {st.name}: up to date, skipped", flush=True)
+            continue
+        print(f"== {st.name}: ipao {' '.join(st.argv)}", flush=True)
+        t0 = time.perf_counter()
+        rc = subprocess.call(ipao + st.argv, cwd=ROOT, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
+        dt = time.perf_counter() - t0
+        if rc != 0:
+            print(f"== {st.name} failed (exit {rc}) after {dt:.1f} s", file=sys.stderr)
+            return rc
+        # stamp after success only, with the inputs as they are now (outputs may be inputs later)
+        stamp.write_text(json.dumps({"stage": st.name, "fingerprint": fingerprint(st, source)}))
+        timings.append((st.name, "ran", dt))
+    total = time.perf_counter() - t_all
+    print("\nstage timings:")
+    for name, status, dt in timings:
+        print(f"  {name:<34s} {status:<42s} {dt:8.1f} s")
+    print(f"  {'total':<34s} {'':<42s} {total:8.1f} s")
+    out = ROOT / ("results/quick" if args.quick else "results")
+    print(f"\ntables and figures: {out}/")
+    if missing:
+        print("\nnot yet available in this version of ipao (see the open issues): "
+              + ", ".join(sorted({m.split()[0] for m in missing})))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
