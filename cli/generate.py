@@ -1,0 +1,56 @@
+"""``ipao generate``: 4D phantoms and their per-phase dose-influence matrices."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from ipao.cli.common import user_errors
+from ipao.config import PHANTOM_NAMES, load_phantom_config
+from ipao.errors import IpaoError
+
+
+@user_errors
+def generate(
+    phantom: str = typer.Option("all", "--phantom", "-p",
+                                help="P101, P111, P114, tiny, all (= the three study phantoms), or a phantom TOML."),
+    out: Path = typer.Option(Path("data"), "--out", "-o", help="Directory for <phantom>.h5."),
+    figures: Path = typer.Option(Path("results"), "--figures",
+                                 help="Directory for <phantom>/phantom.png (slices, ROIs, beams, motion)."),
+    beam_model: Path = typer.Option(None, "--beam-model", help="Beam-model TOML (default: data/beam_model.toml)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Build matched 4D thorax phantoms, their plans and 10 dose-influence matrices each.
+
+    Prints the three matching numbers against the spec's patient table (CTV volume, mean ITV
+    motion, spot count) and writes data/<phantom>.h5 (layout: docs/data-format.md).
+    """
+    from ipao.generate import generate_phantom
+
+    names = ["P101", "P111", "P114"] if phantom == "all" else [phantom]
+    for name in names:
+        if name not in PHANTOM_NAMES and not name.endswith(".toml"):
+            load_phantom_config(name)  # raises the one-line "unknown phantom" error
+    if not out.is_dir():
+        if out.exists():
+            raise IpaoError(f"{out}: --out must be a directory")
+        try:
+            out.mkdir(parents=True)
+        except OSError as exc:
+            raise IpaoError(f"{out}: cannot create output directory ({exc.strerror})") from None
+    bm = None
+    if beam_model is not None:
+        from ipao.dose import BeamModel
+        bm = BeamModel.from_toml(beam_model)
+    failed = []
+    for name in names:
+        cfg = load_phantom_config(name)
+        fig = figures / cfg.name / "phantom.png"
+        path, report = generate_phantom(cfg, out, progress=not quiet, figure_path=fig, beam_model=bm)
+        typer.echo(report.format_report())
+        typer.echo(f"  picture {fig}")
+        if not all(m.ok for m in report.matches):
+            failed.append(cfg.name)
+    if failed:
+        raise IpaoError(f"phantom(s) {', '.join(failed)} outside the matching tolerances (see above)")

@@ -1,0 +1,212 @@
+"""The ``generate`` stage: phantom + plan geometry + dose engine -> spot data on disk.
+
+For every phase ``s`` and field, the dose-influence matrix is computed at the reference-phase
+voxel rows with the pull mapping: the rows are the voxels of the ROIs CTV, CTV+1cm, heart,
+esophagus, healthy lung and right lung in the reference phase; the dose of phase ``s`` is
+evaluated at ``Phantom.pull_points(s, centres of those voxels)`` (where those material points
+sit in phase ``s``) through the RSP of phase ``s``. No registration is involved. One CSC
+float32 matrix (rows x spots, Gy/MU) per phase goes to :func:`ipao.store.write_spot_data`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+from ipao.config import PhantomConfig, config_hash, load_phantom_config
+from ipao.dose.influence import DEFAULT_REL_CUTOFF
+from ipao.phantom import DOSE_ROIS, N_PHASES, Phantom, build_phantom
+from ipao.plan_geometry import PlanGeometry, build_plan_geometry
+
+
+@dataclass
+class Match:
+    """One matching number of a phantom against its patient table."""
+
+    name: str
+    value: float
+    target: float
+    tolerance: float  # allowed relative error
+
+    @property
+    def rel_error(self) -> float:
+        return (self.value - self.target) / self.target if self.target else float("nan")
+
+    @property
+    def ok(self) -> bool:
+        return abs(self.rel_error) <= self.tolerance
+
+
+@dataclass
+class GenerateReport:
+    """What ``generate`` produced and how well the phantom matches its patient."""
+
+    name: str
+    path: Path | None
+    matches: list[Match]
+    n_rows: int = 0
+    n_spots: int = 0
+    n_layers: int = 0
+    field_angles_deg: tuple[float, ...] = ()
+    nnz: list[int] = field(default_factory=list)
+    phase_seconds: list[float] = field(default_factory=list)
+    build_seconds: float = 0.0
+    total_seconds: float = 0.0
+    file_bytes: int = 0
+    calibration: dict = field(default_factory=dict)
+
+    def format_report(self) -> str:
+        lines = [f"phantom {self.name}: {self.n_rows} voxel rows, {self.n_spots} spots in "
+                 f"{self.n_layers} energy layers, fields {list(self.field_angles_deg)} deg"]
+        for m in self.matches:
+            lines.append(f"  {m.name:<18} {m.value:10.3f}  target {m.target:10.3f}  "
+                         f"error {100 * m.rel_error:+6.2f}% (allowed +-{100 * m.tolerance:.0f}%)"
+                         f"{'' if m.ok else '  OUT OF TOLERANCE'}")
+        if self.calibration:
+            c = self.calibration
+            lines.append(f"  calibration: motion scale {c.get('motion_scale_cm', 0):.4f} cm, "
+                         f"tumour radius {c.get('tumour_radius_cm', 0):.4f} cm "
+                         f"({c.get('rounds', 0)} rounds)")
+        for s, (nnz, t) in enumerate(zip(self.nnz, self.phase_seconds, strict=False)):
+            lines.append(f"  phase {s}: nnz {nnz:>11,d}  {t:7.1f} s")
+        if self.path is not None:
+            lines.append(f"  wrote {self.path} ({self.file_bytes / 1e6:.1f} MB) in "
+                         f"{self.total_seconds:.1f} s (phantom + plan {self.build_seconds:.1f} s)")
+        return "\n".join(lines)
+
+
+def matching_numbers(phantom: Phantom, plan: PlanGeometry, cfg: PhantomConfig) -> list[Match]:
+    """CTV volume (end-inhale), motion measure and spot count against the patient table."""
+    p = cfg.patient
+    return [Match("CTV volume (cm3)", phantom.ctv_volume_cm3(0), p.ctv_volume_cm3, 0.02),
+            Match("motion (cm)", phantom.motion_measure_cm(), p.motion_cm, 0.05),
+            Match("spots", float(plan.n_spots), float(p.target_spots), 0.25)]
+
+
+def dose_rows(phantom: Phantom) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Flat voxel indices of the dose-matrix rows, ROI row indices and reference-phase masks."""
+    masks = phantom.roi_masks(phantom.reference_phase)
+    union = np.zeros(phantom.grid.shape, bool)
+    for name in DOSE_ROIS:
+        union |= masks[name]
+    voxel_index = np.flatnonzero(union.ravel()).astype(np.int64)
+    rois = {}
+    for name in (*DOSE_ROIS, "ITV"):
+        flat = np.flatnonzero(masks[name].ravel())
+        rows = np.searchsorted(voxel_index, flat)
+        if name == "ITV" and not np.all(voxel_index[np.minimum(rows, len(voxel_index) - 1)] == flat):
+            continue  # ITV reaches outside the rows: keep it as a mask only
+        rois[name] = rows.astype(np.int64)
+    return voxel_index, rois, masks
+
+
+def phase_matrix(phantom: Phantom, plan: PlanGeometry, s: int, voxel_index: np.ndarray,
+                 beam_model, rsp: np.ndarray | None = None,
+                 rel_cutoff: float = DEFAULT_REL_CUTOFF) -> sp.csc_array:
+    """Dose-influence matrix of phase ``s`` mapped to the reference phase (rows x spots)."""
+    from ipao.dose import field_dose_influence, rsp_from_density
+
+    grid = phantom.grid
+    if rsp is None:
+        rsp = rsp_from_density(phantom.density(s))
+    pts = phantom.pull_points(s, grid.centres(voxel_index))
+    blocks = []
+    for f, angle in enumerate(plan.gantry_deg):
+        sl = plan.field_slice(f)
+        blocks.append(field_dose_influence(
+            rsp, grid, float(angle), plan.isocentre_cm, plan.y_cm[sl], plan.z_cm[sl],
+            plan.energy_mev[sl], pts, beam_model, rel_cutoff=rel_cutoff))
+    mat = sp.hstack(blocks, format="csc") if len(blocks) > 1 else sp.csc_array(blocks[0])
+    mat = sp.csc_array(mat, dtype=np.float32)
+    mat.sort_indices()
+    return mat
+
+
+def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Path,
+                     progress: bool = True, figure_path: str | Path | None = None,
+                     reference_phase: int | None = None, beam_model=None,
+                     rel_cutoff: float | None = None) -> tuple[Path, GenerateReport]:
+    """Build a phantom and its plan, compute the 10 per-phase dose-influence matrices and write
+    ``<out_dir>/<name>.h5``.
+
+    Parameters
+    ----------
+    name_or_cfg : phantom name (``"P101"``), TOML path or PhantomConfig
+    out_dir : directory of the output file (must exist)
+    progress : show a tqdm progress bar over phases x fields
+    figure_path : also draw the phantom picture there (PNG), optional
+    reference_phase : overrides the phantom's reference phase
+    beam_model : ipao.dose.BeamModel (default machine when omitted)
+    rel_cutoff : relative dose cut-off of the sparse matrices (default: the dose engine's,
+        3e-4 of each spot's maximum, which keeps >= 99.9 % of every spot's integral dose)
+
+    Returns
+    -------
+    (path, report)
+    """
+    from tqdm.auto import tqdm
+
+    from ipao.dose import load_default_beam_model, rsp_from_density
+    from ipao.store import SpotData, provenance, write_spot_data
+
+    t0 = time.perf_counter()
+    rel_cutoff = DEFAULT_REL_CUTOFF if rel_cutoff is None else float(rel_cutoff)
+    cfg = name_or_cfg if isinstance(name_or_cfg, PhantomConfig) else load_phantom_config(name_or_cfg)
+    bm = beam_model if beam_model is not None else load_default_beam_model()
+    phantom = build_phantom(cfg, reference_phase=reference_phase)
+    rsp = [rsp_from_density(phantom.density(s)) for s in range(N_PHASES)]
+    plan = build_plan_geometry(phantom, cfg, rsp_phases=rsp, beam_model=bm)
+    voxel_index, rois, masks = dose_rows(phantom)
+    report = GenerateReport(name=cfg.name, path=None, matches=matching_numbers(phantom, plan, cfg),
+                            n_rows=int(voxel_index.size), n_spots=plan.n_spots,
+                            n_layers=plan.n_layers,
+                            field_angles_deg=tuple(float(a) for a in plan.gantry_deg),
+                            calibration=dict(phantom.calibration))
+    report.build_seconds = time.perf_counter() - t0
+
+    matrices = []
+    bar = tqdm(total=N_PHASES, desc=f"generate {cfg.name}", unit="phase", disable=not progress)
+    for s in range(N_PHASES):
+        ts = time.perf_counter()
+        mat = phase_matrix(phantom, plan, s, voxel_index, bm, rsp=rsp[s], rel_cutoff=rel_cutoff)
+        matrices.append(mat)
+        report.nnz.append(int(mat.nnz))
+        report.phase_seconds.append(time.perf_counter() - ts)
+        bar.set_postfix(nnz=f"{mat.nnz:,d}")
+        bar.update(1)
+    bar.close()
+
+    prov = {"stage": "generate", "phantom": cfg.name, "phantom_config": str(cfg.source),
+            "phantom_config_hash": config_hash(cfg), "beam_model": str(bm.name),
+            "beam_model_source": str(bm.source), "rel_cutoff": float(rel_cutoff),
+            "isocentre_cm": ",".join(f"{v:.6f}" for v in plan.isocentre_cm)}
+    for k, v in phantom.calibration.items():
+        prov[f"calibration_{k}"] = v if isinstance(v, str | int) else float(v)
+    for m in report.matches:
+        prov[f"match_{m.name.split(' ')[0].lower()}"] = float(m.value)
+    data = SpotData(
+        name=cfg.name, grid_shape=tuple(int(n) for n in phantom.grid.shape),
+        voxel_size_cm=float(phantom.grid.voxel_size_cm),
+        origin_cm=tuple(float(o) for o in phantom.grid.origin_cm),
+        voxel_index=voxel_index,
+        voxel_volume=np.full(voxel_index.size, phantom.grid.voxel_volume_cm3),
+        rois=rois, spots=plan.spot_table(), dose_influence=matrices,
+        reference_phase=int(phantom.reference_phase),
+        mean_period_s=float(cfg.patient.mean_period_s), sd_period_s=float(cfg.patient.sd_period_s),
+        field_angles_deg=np.asarray(plan.gantry_deg, float),
+        roi_masks={k: np.asarray(v, bool) for k, v in masks.items()},
+        density=np.stack([phantom.density(s) for s in range(N_PHASES)]).astype(np.float32),
+        provenance=provenance(**prov))
+    out = Path(out_dir) / f"{cfg.name}.h5"
+    path = write_spot_data(out, data)
+    report.path = Path(path)
+    report.file_bytes = Path(path).stat().st_size
+    if figure_path is not None:
+        from ipao.phantom_figure import plot_phantom
+        plot_phantom(phantom, plan, figure_path)
+    report.total_seconds = time.perf_counter() - t0
+    return Path(path), report

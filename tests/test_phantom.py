@@ -1,0 +1,160 @@
+"""Phantom anatomy, ROI masks and breathing deformation (ipao.phantom)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from ipao.config import load_phantom_config
+from ipao.errors import ConfigError
+from ipao.phantom import N_PHASES, build_phantom, phase_amplitude
+
+
+def _cfg(name="tiny", **anatomy):
+    cfg = load_phantom_config(name)
+    return dataclasses.replace(cfg, anatomy={**cfg.anatomy, **anatomy})
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return build_phantom(load_phantom_config("tiny"))
+
+
+@pytest.fixture(scope="module")
+def rigid():
+    shift = (0.0, 0.4, 1.0)
+    return build_phantom(_cfg(deformation="rigid", calibrate=False, rigid_shift_cm=list(shift))), np.array(shift)
+
+
+def test_phase_amplitudes():
+    assert [phase_amplitude(s) for s in range(10)] == [
+        (0.9, False), (0.7, False), (0.5, False), (0.3, False), (0.1, False),
+        (0.1, True), (0.3, True), (0.5, True), (0.7, True), (0.9, True)]
+    with pytest.raises(ValueError):
+        phase_amplitude(10)
+
+
+def test_densities_and_regions(tiny):
+    d = tiny.density(tiny.reference_phase)
+    m = tiny.roi_masks(tiny.reference_phase)
+    assert d.dtype == np.float32 and d.shape == tiny.grid.shape
+    np.testing.assert_allclose(d[~m["body"]], 0.001)
+    np.testing.assert_allclose(d[m["healthy lung"]], 0.26)
+    assert 1.6 <= d[m["spine"]].min() and d[m["spine"]].max() <= 1.85
+    assert np.all((d[m["CTV"]] >= 1.0) & (d[m["CTV"]] <= 1.05))
+    soft = m["body"] & ~m["right lung"] & ~m["left lung"] & ~m["spine"] & ~m["heart"]
+    np.testing.assert_allclose(d[soft & ~m["esophagus"]], 1.04)
+    # tumour in the right lung = patient right = -x
+    assert tiny.ctv_centroid_cm()[0] < 0
+
+
+def test_roi_relations(tiny):
+    for s in (0, 5):
+        m = tiny.roi_masks(s)
+        assert m["CTV"].any()
+        assert np.all(m["CTV+1cm"] >= m["CTV"])          # expansion includes the CTV
+        assert not np.any(m["healthy lung"] & m["CTV"])
+        assert np.all(m["healthy lung"] | m["CTV"] >= m["right lung"])
+        assert np.all(m["CTV+1cm"] <= m["body"])
+        assert np.all(m["ITV"] >= m["CTV"])
+        # isotropic 1 cm: a 1 cm sphere has ~4.19 cm3 -> expansion volume well above the CTV's
+        v = tiny.grid.voxel_volume_cm3
+        assert m["CTV+1cm"].sum() * v > 3.0 * m["CTV"].sum() * v
+        # every voxel within 1 cm of the CTV is in, none beyond 1 cm
+        from scipy import ndimage
+        dist = ndimage.distance_transform_edt(~m["CTV"], sampling=tiny.grid.voxel_size_cm)
+        np.testing.assert_array_equal(m["CTV+1cm"], (dist <= 1.0 + 1e-9) & m["body"])
+    itv = tiny.roi_masks(0)["ITV"]
+    union = np.zeros_like(itv)
+    for s in range(N_PHASES):
+        union |= tiny.roi_masks(s)["CTV"]
+    np.testing.assert_array_equal(itv, union)
+
+
+def test_deformation_invertible_and_static_outside_lung():
+    ph = build_phantom(load_phantom_config("P111"))   # the largest motion of the three patients
+    g = ph.grid
+    x = g.centres()
+    masks = ph.roi_masks(0)
+    body = masks["body"]
+    from scipy import ndimage
+    outline = body & ~ndimage.binary_erosion(body)
+    for s in (0, 9, 4):
+        a, rising = phase_amplitude(s)
+        u = ph.displacement(x, a, rising).reshape(*g.shape, 3)
+        assert np.abs(u).max() > (0.5 if a > 0.5 else 0.05)
+        jac = np.empty(g.shape + (3, 3))
+        for i in range(3):
+            grads = np.gradient(u[..., i], g.voxel_size_cm)
+            for j in range(3):
+                jac[..., i, j] = grads[j] + (i == j)
+        det = np.linalg.det(jac)
+        assert det.min() > 0.0
+        assert np.abs(u[masks["spine"]]).max() == 0.0
+        assert np.abs(u[outline]).max() == 0.0
+        assert np.abs(u[masks["heart"]]).max() == 0.0
+    # inverse and forward maps agree
+    idx = np.flatnonzero(masks["right lung"].ravel())[::50]
+    X = ph.from_phase(g.centres(idx), 0)
+    np.testing.assert_allclose(ph.to_phase(X, 0), g.centres(idx), atol=1e-5)
+
+
+def test_phases_distinct_with_hysteresis(tiny):
+    dens = [tiny.density(s) for s in range(N_PHASES)]
+    for i in range(N_PHASES):
+        for j in range(i + 1, N_PHASES):
+            assert not np.array_equal(dens[i], dens[j]), (i, j)
+    # same amplitude 0.7 on the falling (1) and rising (8) halves: different anatomy
+    assert phase_amplitude(1)[0] == phase_amplitude(8)[0]
+    p = tiny.grid.centres(np.flatnonzero(tiny.roi_masks(0)["CTV"].ravel()))
+    d18 = np.linalg.norm(tiny.pull_points(1, p) - tiny.pull_points(8, p), axis=1)
+    assert d18.min() > 0.05
+    # the chest wall does not move, the tumour does: WEPL of a lateral beam changes
+    m = tiny.roi_masks(0)
+    assert np.array_equal(m["body"], tiny.roi_masks(5)["body"])
+    assert not np.array_equal(m["CTV"], tiny.roi_masks(5)["CTV"])
+
+
+def test_pull_points(tiny):
+    p = tiny.grid.centres(np.flatnonzero(tiny.roi_masks(0)["CTV"].ravel()))
+    np.testing.assert_array_equal(tiny.pull_points(tiny.reference_phase, p), p)
+    q = tiny.pull_points(5, p)
+    # from end-inhale to end-exhale the tumour moves superiorly (+z), by about the motion
+    dz = q[:, 2] - p[:, 2]
+    assert dz.min() > 0
+    assert abs(np.linalg.norm(q - p, axis=1).mean() - tiny.motion_measure_cm()) < 0.05
+    # a point outside the lungs does not move
+    far = np.array([[0.0, -5.5, 0.0]])   # spine
+    np.testing.assert_array_equal(tiny.pull_points(5, far), far)
+
+
+def test_rigid_translation_pull_points(rigid):
+    ph, shift = rigid
+    p = ph.grid.centres(np.arange(0, ph.grid.n_voxels, 997))
+    a_ref = phase_amplitude(ph.reference_phase)[0]
+    for s in range(N_PHASES):
+        expected = p + (phase_amplitude(s)[0] - a_ref) * shift
+        np.testing.assert_allclose(ph.pull_points(s, p), expected, atol=1e-9)
+
+
+def test_calibration_hits_targets(tiny):
+    cfg = load_phantom_config("tiny")
+    assert abs(tiny.ctv_volume_cm3(0) / cfg.patient.ctv_volume_cm3 - 1) < 0.02
+    assert abs(tiny.motion_measure_cm() / cfg.patient.motion_cm - 1) < 0.05
+    # a different target moves the solution
+    other = dataclasses.replace(cfg, patient=dataclasses.replace(cfg.patient, motion_cm=0.5))
+    ph = build_phantom(other)
+    assert abs(ph.motion_measure_cm() - 0.5) < 0.025
+
+
+def test_anatomy_config_errors():
+    with pytest.raises(ConfigError, match="anatomy.bogus"):
+        build_phantom(_cfg(bogus=1.0))
+    with pytest.raises(ConfigError, match="anatomy.voxel_size_cm"):
+        build_phantom(_cfg(voxel_size_cm=-1.0))
+    with pytest.raises(ConfigError, match="grid_size_cm"):
+        build_phantom(_cfg(grid_size_cm=[1.0, 2.0]))
+    with pytest.raises(ConfigError, match="invertible"):
+        build_phantom(_cfg(transition_cm=0.5))
