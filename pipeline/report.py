@@ -1,0 +1,177 @@
+"""``ipao report``: the study's tables and figures from ``ipao evaluate`` results.
+
+method.md sections 7 and 8. Metrics are reported in % of the prescription. Percentiles are
+numpy's default (linear interpolation between order statistics); IQR = p75 - p25; the IQR
+relative to IPRO's is per phantom and metric. Confidence intervals are percentile bootstraps
+over scenarios (seeded, so the same results give the same intervals).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ipao.errors import IpaoError
+from ipao.metrics import metric_columns
+from ipao.table_io import write_frame_atomic
+
+METHOD_ORDER = ["4dro", "ipo", "ipro", "ipao", "ipao-oracle", "ipao-adaptive-period"]
+LABELS = {"4dro": "4DRO", "ipo": "IPO", "ipro": "IPRO", "ipao": "IPAO",
+          "ipao-oracle": "IPAO (oracle)", "ipao-adaptive-period": "IPAO (adaptive period)"}
+COLORS = {"4dro": "#4c72b0", "ipo": "#dd8452", "ipro": "#55a868", "ipao": "#c44e52",
+          "ipao-oracle": "#8172b3", "ipao-adaptive-period": "#937860"}
+PERCENTILES = (5, 25, 50, 75, 95)
+BOOTSTRAP_SEED = 20240503
+BOOTSTRAP_N = 2000
+
+
+def method_label(method: str, predictor: str) -> str:
+    """Row label: IPAO runs with a non-study predictor get the predictor appended."""
+    if method == "ipao" and predictor and predictor != "study":
+        return f"ipao-{predictor}"
+    return method
+
+
+def load_results(results_dir: str | Path) -> pd.DataFrame:
+    """All ``scenarios_<predictor>.csv`` under ``results_dir`` (one folder per phantom)."""
+    results_dir = Path(results_dir)
+    if not results_dir.is_dir():
+        raise IpaoError(f"{results_dir}: results directory not found")
+    files = sorted(results_dir.glob("*/scenarios_*.csv"))
+    if not files:
+        raise IpaoError(f"{results_dir}: no scenarios_*.csv found (run `ipao evaluate` first)")
+    frames = []
+    for f in files:
+        try:
+            df = pd.read_csv(f, comment="#", keep_default_na=False)
+        except (pd.errors.ParserError, UnicodeDecodeError, pd.errors.EmptyDataError) as exc:
+            raise IpaoError(f"{f}: unreadable results table ({str(exc).splitlines()[0][:80]})") from None
+        need = {"phantom", "scenario", "method", "predictor", *metric_columns()}
+        if not need <= set(df.columns):
+            raise IpaoError(f"{f}: missing columns {', '.join(sorted(need - set(df.columns)))}")
+        pred = f.stem.split("_", 1)[1]
+        if pred != "study":  # ablation files contribute only their IPAO rows
+            df = df[df["method"] == "ipao"]
+        df = df.assign(label=[method_label(m, p) for m, p in zip(df["method"], df["predictor"], strict=True)])
+        frames.append(df)
+    return pd.concat(frames, ignore_index=True)
+
+
+def _bootstrap_ci(values: np.ndarray, stat, rng: np.random.Generator) -> tuple[float, float]:
+    idx = rng.integers(0, values.size, (BOOTSTRAP_N, values.size))
+    stats = stat(values[idx])
+    return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
+
+
+def summary_table(df: pd.DataFrame, prescription_gy: float) -> pd.DataFrame:
+    """Per phantom x method x metric statistics, % of prescription (nominal scenario apart)."""
+    rows = []
+    rng = np.random.default_rng(BOOTSTRAP_SEED)
+    for (phantom, label), grp in df.groupby(["phantom", "label"], sort=False):
+        sampled = grp[grp["scenario"] >= 0]
+        nominal = grp[grp["scenario"] < 0]
+        for metric in metric_columns():
+            v = 100.0 * sampled[metric].to_numpy(dtype=float) / prescription_gy
+            if v.size == 0:
+                continue
+            p = np.percentile(v, PERCENTILES)
+            ci5 = _bootstrap_ci(v, lambda a: np.percentile(a, 5, axis=1), rng)
+            ciq = _bootstrap_ci(v, lambda a: np.subtract(*np.percentile(a, [75, 25], axis=1)), rng)
+            nom = 100.0 * float(nominal[metric].iloc[0]) / prescription_gy if len(nominal) else np.nan
+            rows.append({"phantom": phantom, "method": label, "metric": metric,
+                         "n_scenarios": v.size, "mean": v.mean(),
+                         **{f"p{q}": x for q, x in zip(PERCENTILES, p, strict=True)},
+                         "iqr": p[3] - p[1], "nominal": nom,
+                         "p5_ci_low": ci5[0], "p5_ci_high": ci5[1],
+                         "iqr_ci_low": ciq[0], "iqr_ci_high": ciq[1]})
+    out = pd.DataFrame(rows)
+    if out.empty:
+        raise IpaoError("no sampled scenarios in the results")
+    ipro = out[out["method"] == "ipro"].set_index(["phantom", "metric"])["iqr"]
+    key = list(zip(out["phantom"], out["metric"], strict=True))
+    out["iqr_rel_ipro"] = [out["iqr"].iloc[i] / ipro.get(k, np.nan) if ipro.get(k, 0) else np.nan
+                           for i, k in enumerate(key)]
+    order = {m: i for i, m in enumerate(METHOD_ORDER)}
+    out["_o"] = out["method"].map(lambda m: order.get(m, 99))
+    return out.sort_values(["phantom", "_o"], kind="stable").drop(columns="_o").reset_index(drop=True)
+
+
+def compact_summary(table: pd.DataFrame) -> pd.DataFrame:
+    """phantom x method: CTV D98 p5, D98 IQR, D2 mean, D2 IQR (% of prescription)."""
+    t = table.set_index(["phantom", "method", "metric"])
+    rows = []
+    for (phantom, method), _ in table.groupby(["phantom", "method"], sort=False):
+        rows.append({"phantom": phantom, "method": method,
+                     "ctv_d98_p5": t.loc[(phantom, method, "ctv_d98"), "p5"],
+                     "ctv_d98_iqr": t.loc[(phantom, method, "ctv_d98"), "iqr"],
+                     "ctv_d2_mean": t.loc[(phantom, method, "ctv_d2"), "mean"],
+                     "ctv_d2_iqr": t.loc[(phantom, method, "ctv_d2"), "iqr"]})
+    return pd.DataFrame(rows)
+
+
+def markdown(frame: pd.DataFrame, digits: int = 2) -> str:
+    cols = list(frame.columns)
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for _, r in frame.iterrows():
+        cells = [f"{v:.{digits}f}" if isinstance(v, float) else str(v) for v in r]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def delivery_table(df: pd.DataFrame) -> pd.DataFrame:
+    s = df[df["scenario"] >= 0]
+    g = s.groupby(["phantom", "label"], sort=False)["delivery_time_s"]
+    out = g.agg(["mean", "std", "min", "max"]).reset_index().rename(columns={"label": "method"})
+    nom = df[df["scenario"] < 0].set_index(["phantom", "label"])["delivery_time_s"]
+    out["nominal"] = [nom.get((p, m), np.nan) for p, m in zip(out["phantom"], out["method"], strict=True)]
+    return out
+
+
+def ipao_layer_table(results_dir: Path) -> pd.DataFrame:
+    """Prediction accuracy and per-layer solve-time statistics of IPAO runs."""
+    rows = []
+    for f in sorted(results_dir.glob("*/layers_*.csv")):
+        pred = f.stem.split("_", 1)[1]
+        lay = pd.read_csv(f, comment="#")
+        tim_file = f.with_name(f"timings_{pred}.csv")
+        tim = pd.read_csv(tim_file, comment="#") if tim_file.exists() else None
+        sampled = lay[lay["scenario"] >= 0]
+        nominal = lay[lay["scenario"] < 0]
+        row = {"phantom": f.parent.name, "predictor": pred, "layers_per_scenario":
+               sampled.groupby("scenario").size().mean(),
+               "predicted_correct_mean": sampled["predicted_correct"].mean(),
+               "predicted_correct_p5": np.percentile(sampled["predicted_correct"], 5),
+               "predicted_correct_nominal": nominal["predicted_correct"].mean() if len(nominal) else np.nan,
+               "iterations_mean": sampled["iterations"].mean()}
+        if tim is not None and len(tim):
+            t = tim["solve_ms"].to_numpy()
+            row.update({"solve_ms_p50": np.percentile(t, 50), "solve_ms_p99": np.percentile(t, 99),
+                        "solve_ms_max": t.max()})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def build_report(results_dir: str | Path, prescription_gy: float = 2.0, figures: bool = True,
+                 spot_dir: str | Path | None = None) -> dict[str, Path]:
+    """Write the tables (and figures) of the study into ``results_dir``; returns name -> path."""
+    results_dir = Path(results_dir)
+    df = load_results(results_dir)
+    table = summary_table(df, prescription_gy)
+    files = {}
+    files["metrics"] = results_dir / "metrics.csv"
+    write_frame_atomic(files["metrics"], table)
+    comp = compact_summary(table)
+    files["summary"] = results_dir / "summary.csv"
+    write_frame_atomic(files["summary"], comp)
+    files["delivery_time"] = results_dir / "delivery_time.csv"
+    write_frame_atomic(files["delivery_time"], delivery_table(df))
+    lay = ipao_layer_table(results_dir)
+    if len(lay):
+        files["ipao_layers"] = results_dir / "ipao_layers.csv"
+        write_frame_atomic(files["ipao_layers"], lay)
+    if figures:
+        from ipao import report_figures
+        files.update(report_figures.all_figures(results_dir, df, prescription_gy, spot_dir))
+    return files
