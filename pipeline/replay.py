@@ -37,7 +37,9 @@ class Delivery:
         Time from the first spot's start to the end of the last spot's irradiation, per field.
     layers : dict of arrays or None
         IPAO only: per re-optimization point, ``layer``, ``objective``, ``iterations``,
-        ``predicted_correct`` (fraction of the layer's spots whose predicted phase was right),
+        ``predicted_correct`` (fraction of the layer's spots whose predicted phase is the phase
+        they were delivered in, with the re-optimized weights' timing), ``signal_correct`` (the
+        same at the times the controller planned with: the predictor's own accuracy),
         ``solve_ms`` (wall time; not reproducible, kept apart from the results).
     """
 
@@ -139,7 +141,8 @@ def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
     delivered = np.zeros(stack.n_vox)
     slices = layer_slices(spots.layer)
     field_end = np.zeros(spots.n_fields)
-    rec = {k: [] for k in ("layer", "objective", "iterations", "predicted_correct", "solve_ms")}
+    rec = {k: [] for k in ("layer", "objective", "iterations", "predicted_correct",
+                           "signal_correct", "solve_ms")}
     t_next = 0.0  # start time of the next layer's first spot in its field
     for li, sl in enumerate(slices):
         f = int(spots.field[sl.start])
@@ -167,6 +170,8 @@ def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
                 settings.problems.append((constant, layer_idx, s_pred[:m].copy(), x[sl].copy()))
             x[sl] = np.maximum(res.x, settings.lower)
             predicted_layer = s_pred[:m]
+            # the predictor alone: its phases against the true ones at the same (planned) times
+            signal_right = float(np.mean(scenario.phase_at(spots.field[sl], t_pred[:m]) == predicted_layer))
         # deliver layer li with the current weights at true times and true phases
         idx = np.arange(sl.start, sl.stop)
         start[sl] = _times_from(spots, x, idx, t_next, timing)
@@ -177,6 +182,7 @@ def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
             rec["objective"].append(res.objective)
             rec["iterations"].append(res.iterations)
             rec["predicted_correct"].append(float(np.mean(predicted_layer == phases[sl])))
+            rec["signal_correct"].append(signal_right)
             rec["solve_ms"].append(1000.0 * wall)
         last = sl.stop - 1
         end_last = start[last] + dose_rate_ms_per_mu(x[last:last + 1], timing)[0] * x[last]

@@ -22,6 +22,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ipao.fingerprint import source_fingerprint
+
 ROOT = Path(__file__).resolve().parents[1]
 STAMPS = ROOT / ".stamps"
 
@@ -33,15 +35,6 @@ class Stage:
     argv: list[str]
     inputs: list[Path] = field(default_factory=list)
     outputs: list[Path] = field(default_factory=list)
-
-
-def _source_fingerprint() -> str:
-    h = hashlib.sha256()
-    for folder in ("pipeline", "cli"):
-        for p in sorted((ROOT / folder).rglob("*.py")):
-            h.update(p.relative_to(ROOT).as_posix().encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()
 
 
 def _file_fingerprint(p: Path) -> str:
@@ -105,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     phantoms = ["tiny"] if args.quick else args.phantoms
     stages = plan_stages(phantoms, args.quick, args.workers)
     STAMPS.mkdir(exist_ok=True)
-    source = _source_fingerprint()
+    source = source_fingerprint()
     timings: list[tuple[str, str, float]] = []
     missing: list[str] = []
     ipao = [sys.executable, "-m", "ipao.cli.main"]

@@ -12,9 +12,7 @@ from __future__ import annotations
 import contextlib
 import datetime as _dt
 import os
-import shutil
 import subprocess
-import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +23,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ipao.errors import StoreError
+from ipao.table_io import atomic_path
 
 FORMAT_NAME = "ipao-spot-data"
 SCHEMA_VERSION = 1
@@ -67,34 +66,6 @@ def provenance(**extra: Any) -> dict[str, Any]:
     out.update({k: v for k, v in extra.items() if v is not None})
     return out
 
-
-@contextlib.contextmanager
-def atomic_path(path: str | Path, copy_existing: bool = False) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success rename it over ``path``.
-
-    On any exception the temporary file is removed and ``path`` is left as it was. With
-    ``copy_existing`` the temporary file starts as a copy of ``path`` (for in-place updates).
-    """
-    path = Path(path)
-    directory = path.parent if str(path.parent) else Path(".")
-    if not directory.exists():
-        raise StoreError(f"{directory}: output directory does not exist")
-    if not os.access(directory, os.W_OK):
-        raise StoreError(f"{directory}: output directory is not writable")
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        if copy_existing:
-            shutil.copyfile(path, tmp)
-        yield tmp
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,0 +1,34 @@
+"""``ipao bench``: layer-solver and replay benchmarks -> results/bench.json."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from ipao.cli.common import user_errors
+from ipao.config import DEFAULT_EXPERIMENT
+from ipao.errors import IpaoError
+
+
+@user_errors
+def bench(
+    spot_file: Path = typer.Argument(Path("data/P114.h5"), help="Spot-data file with a 4DRO plan (default: P114, the largest)."),
+    scenarios: int = typer.Option(2, "--scenarios", "-n", help="IPAO replays whose layer problems are recorded."),
+    max_clarabel: int = typer.Option(40, "--max-clarabel", help="Layer problems also solved by Clarabel (slow)."),
+    out: Path = typer.Option(Path("results/bench.json"), "--out", "-o", help="JSON report."),
+    config: Path = typer.Option(DEFAULT_EXPERIMENT, "--config", help="Experiment configuration."),
+) -> None:
+    """Time every layer solver on the same recorded IPAO problems, and the scenario replays.
+
+    Reports p50/p99/max per-layer solve time, gap and speed-up relative to Clarabel, replay time
+    per scenario against the floor of one pass over the plan's nonzeros, peak memory.
+    """
+    from ipao.bench import format_bench, run_bench, write_bench
+
+    if scenarios < 1 or max_clarabel < 1:
+        raise IpaoError("--scenarios and --max-clarabel must be >= 1")
+    rep = run_bench(spot_file, scenarios, max_clarabel, config)
+    write_bench(rep, out)
+    typer.echo(format_bench(rep))
+    typer.echo(f"\nwrote {out}")

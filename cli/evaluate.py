@@ -1,0 +1,66 @@
+"""``ipao evaluate``: replay breathing scenarios for every plan and run IPAO."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from ipao.cli.common import user_errors
+from ipao.config import DEFAULT_EXPERIMENT
+from ipao.errors import IpaoError
+
+
+@user_errors
+def evaluate(
+    spot_file: Path = typer.Argument(..., help="Spot-data file with plans (data/<phantom>.h5)."),
+    methods: str = typer.Option("4dro,ipo,ipro,ipao", "--methods", "-m",
+                                help="Comma-separated methods: 4dro, ipo, ipro, ipao."),
+    scenarios: int = typer.Option(None, "--scenarios", "-n",
+                                  help="Number of sampled breathing scenarios (default: experiment config, 500)."),
+    workers: int = typer.Option(2, "--workers", "-j", help="Local worker processes (1 = in this process)."),
+    predictor: str = typer.Option("study", "--predictor",
+                                  help="IPAO phase predictor: study, oracle or adaptive-period."),
+    out: Path = typer.Option(None, "--out", "-o", help="Results directory (default: results/<phantom>)."),
+    config: Path = typer.Option(DEFAULT_EXPERIMENT, "--config", help="Experiment configuration (TOML)."),
+    solver: str = typer.Option("newton", "--solver", help="IPAO layer solver: newton, lbfgs or clarabel."),
+    budget: str = typer.Option("study", "--budget",
+                               help="IPAO layer budget: study (20 iterations) or converge (to tolerance)."),
+    scheduler: str = typer.Option(None, "--scheduler", help="Dask scheduler address tcp://HOST:PORT."),
+    dask_local: int = typer.Option(None, "--dask-local", help="Run on a Dask LocalCluster of N worker processes."),
+    force: bool = typer.Option(False, "--force", help="Discard results of a different run in the output directory."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Replay the nominal and N sampled breathing scenarios for every plan, and run IPAO.
+
+    Every method sees the same scenarios (the phantom's evaluation seed). Finished scenario
+    chunks are checkpointed: run the same command again after an interruption and it resumes.
+    """
+    from ipao.evaluate import evaluate_file, scenarios_per_second
+    from ipao.executors import make_executor
+    from ipao.store import read_spot_data
+
+    names = tuple(m.strip().lower() for m in methods.split(",") if m.strip())
+    if workers < 1:
+        raise IpaoError(f"--workers must be >= 1, got {workers}")
+    if solver not in ("newton", "lbfgs", "clarabel"):
+        raise IpaoError(f"unknown solver '{solver}' (known: newton, lbfgs, clarabel)")
+    if budget not in ("study", "converge"):
+        raise IpaoError(f"unknown budget '{budget}' (known: study, converge)")
+    if dask_local is not None and dask_local < 1:
+        raise IpaoError(f"--dask-local must be >= 1, got {dask_local}")
+    if out is None:
+        meta = read_spot_data(spot_file, matrices=False)
+        out = Path("results") / meta.name
+    executor = make_executor(workers, scheduler, dask_local)
+    try:
+        summary = evaluate_file(spot_file, out, names, scenarios, predictor, config, executor,
+                                force=force, progress=not quiet, ipao_solver=solver, ipao_budget=budget)
+    finally:
+        executor.close()
+    rate = scenarios_per_second(summary)
+    typer.echo(f"{summary['scenarios']} scenarios ({summary['evaluated_now']} evaluated now, "
+               f"{summary['seconds']:.1f} s, {rate:.2f} scenarios/s with {executor.name}"
+               f" x{executor.workers})")
+    for f in summary["files"]:
+        typer.echo(f"  wrote {f}")

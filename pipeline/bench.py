@@ -1,0 +1,180 @@
+"""``ipao bench``: how fast the study runs, measured against baselines taken in the same run.
+
+1. Per-layer IPAO problems recorded from real IPAO replays (default P114, the largest phantom),
+   solved by every layer solver on the same problems: wall time p50 / p99 / max, objective gap
+   relative to Clarabel's optimum, speed-up relative to Clarabel.
+2. Non-adaptive replay time per scenario against the floor of one pass over the plan's nonzeros
+   (one phase-mixed product over all spots, measured here), and IPAO replay time per scenario.
+3. Peak memory of the process, and the machine (CPU model, cores).
+
+Timings are reported as ratios against baselines measured in the same run; nothing here is a
+pass/fail test.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ipao.errors import IpaoError
+
+
+def machine() -> dict:
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "numpy": np.__version__, "platform": platform.platform()}
+
+
+def peak_memory_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _stats_ms(t: np.ndarray) -> dict:
+    t = 1000.0 * np.asarray(t)
+    return {"p50_ms": float(np.percentile(t, 50)), "p99_ms": float(np.percentile(t, 99)),
+            "max_ms": float(t.max()), "mean_ms": float(t.mean()), "n": int(t.size)}
+
+
+def run_bench(spot_file: str | Path, n_scenarios: int = 2, max_clarabel: int = 40,
+              config_file: str | Path | None = None, progress: bool = True) -> dict:
+    """Run the benchmark on one spot-data file with a stored 4DRO plan; returns the report dict."""
+    from threadpoolctl import threadpool_limits
+    from tqdm import tqdm
+
+    from ipao.config import load_experiment_config
+    from ipao.dose_products import PhaseStack
+    from ipao.motion import CycleSampler, Predictor
+    from ipao.objectives import ObjectiveSet
+    from ipao.optimize.layer import LAYER_METHODS, solve_layer
+    from ipao.replay import IpaoSettings, replay, run_ipao, scenario_cover_ms
+    from ipao.store import list_plans, read_plan, read_spot_data
+
+    cfg = load_experiment_config(config_file)
+    t0 = time.perf_counter()
+    data = read_spot_data(spot_file)
+    stack = PhaseStack(data.dose_influence)
+    data.dose_influence = [stack.phase_matrix(p) for p in range(stack.n_phases)]
+    load_s = time.perf_counter() - t0
+    if "4dro" not in list_plans(spot_file):
+        raise IpaoError(f"{spot_file}: no 4DRO plan (run `ipao optimize {spot_file} --method 4dro`)")
+    plans = {m: read_plan(spot_file, m, data.n_spots).weights
+             for m in list_plans(spot_file) if m in ("4dro", "ipo", "ipro")}
+    objset = ObjectiveSet.from_spot_data(cfg, data)
+    cover = scenario_cover_ms(data.spots, list(plans.values()), cfg.timing)
+    sampler = CycleSampler(data.mean_period_s, data.sd_period_s, cfg.breathing, cfg.seeds.evaluation,
+                           data.name)
+    scenarios = [sampler.scenario(i, cover) for i in range(n_scenarios)]
+    predictor = Predictor("study", data.mean_period_s)
+    out: dict = {"spot_file": str(spot_file), "phantom": data.name, "machine": machine(),
+                 "n_spots": data.n_spots, "n_voxels": data.n_voxels, "nnz_total": stack.nnz,
+                 "load_s": load_s}
+    with threadpool_limits(1):
+        w = plans["4dro"]
+        # warm the numba kernels before timing anything
+        stack.dose(0, w)
+        # floor: one pass over the plan's nonzeros (all spots, one phase each)
+        reps = 5
+        ta = time.perf_counter()
+        for r in range(reps):
+            stack.dose(np.full(data.n_spots, r % stack.n_phases), w)
+        floor = (time.perf_counter() - ta) / reps
+        tb = time.perf_counter()
+        for sc in scenarios:
+            replay(stack, data.spots, w, sc, cfg.timing)
+        per_replay = (time.perf_counter() - tb) / len(scenarios)
+        out["one_pass_floor_s"] = floor
+        out["replay_per_scenario_s"] = per_replay
+        out["replay_over_floor"] = per_replay / floor
+        # IPAO replays, recording every layer problem
+        settings = IpaoSettings(solver="newton", max_iter=cfg.budgets.ipao_layer_iterations,
+                                lower=cfg.min_spot_weight_mu, predictor=predictor,
+                                record_problems=True)
+        tc = time.perf_counter()
+        for sc in tqdm(scenarios, desc="IPAO replays", disable=not progress):
+            run_ipao(stack, data.spots, objset, w, sc, cfg.timing, settings)
+        out["ipao_replay_per_scenario_s"] = (time.perf_counter() - tc) / len(scenarios)
+        problems = settings.problems
+        out["n_layer_problems"] = len(problems)
+        out["layer_sizes"] = {"min": int(min(p[1].size for p in problems)),
+                              "max": int(max(p[1].size for p in problems)),
+                              "mean": float(np.mean([p[1].size for p in problems]))}
+        rng = np.random.default_rng(0)
+        sub = np.sort(rng.choice(len(problems), min(max_clarabel, len(problems)), replace=False))
+        results: dict[str, dict] = {}
+        objectives: dict[str, np.ndarray] = {}
+        for method in LAYER_METHODS:
+            chosen = sub if method == "clarabel" else np.arange(len(problems))
+            times, objs = [], []
+            for i in tqdm(chosen, desc=f"layer solver {method}", disable=not progress):
+                const, spots, phases, x0 = problems[i]
+                kwargs = {} if method == "clarabel" else {"max_iter": None, "rtol": 1e-12}
+                ts = time.perf_counter()
+                res = solve_layer(objset, const, stack, spots, phases, x0, cfg.min_spot_weight_mu,
+                                  method=method, **kwargs)
+                times.append(time.perf_counter() - ts)
+                objs.append(res.objective)
+            results[method] = {**_stats_ms(np.array(times)), "problems": "subset" if method == "clarabel" else "all"}
+            objectives[method] = np.full(len(problems), np.nan)
+            objectives[method][chosen] = objs
+        ref = objectives["clarabel"][sub]
+        clar_mean = results["clarabel"]["mean_ms"]
+        for method in LAYER_METHODS:
+            gap = (objectives[method][sub] - ref) / np.abs(ref)
+            results[method]["gap_vs_clarabel_max"] = float(np.max(gap))
+            results[method]["gap_vs_clarabel_median"] = float(np.median(gap))
+            t_same = results[method]["mean_ms"]
+            results[method]["speedup_vs_clarabel"] = clar_mean / t_same if t_same > 0 else float("nan")
+        # the study budget (20 iterations) for the default solver, on all problems
+        times = []
+        for const, spots, phases, x0 in problems:
+            ts = time.perf_counter()
+            solve_layer(objset, const, stack, spots, phases, x0, cfg.min_spot_weight_mu,
+                        method="newton", max_iter=cfg.budgets.ipao_layer_iterations)
+            times.append(time.perf_counter() - ts)
+        results["newton (study budget)"] = _stats_ms(np.array(times))
+        out["layer_solvers"] = results
+    out["peak_memory_mb"] = peak_memory_mb()
+    return out
+
+
+def format_bench(rep: dict) -> str:
+    m = rep["machine"]
+    lines = [f"ipao bench on {rep['phantom']} ({rep['n_spots']} spots, {rep['nnz_total']:,d} nonzeros) — "
+             f"{m['cpu']}, {m['cores']} cores",
+             f"  replay per scenario {rep['replay_per_scenario_s'] * 1000:.1f} ms = "
+             f"{rep['replay_over_floor']:.2f} x one-pass floor ({rep['one_pass_floor_s'] * 1000:.1f} ms)",
+             f"  IPAO replay per scenario {rep['ipao_replay_per_scenario_s']:.2f} s "
+             f"({rep['n_layer_problems']} layer problems recorded, "
+             f"{rep['layer_sizes']['min']}-{rep['layer_sizes']['max']} spots)",
+             "",
+             f"  {'solver':<22s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} {'gap max':>10s} {'speed-up':>9s}"]
+    for name, r in rep["layer_solvers"].items():
+        gap = r.get("gap_vs_clarabel_max", float("nan"))
+        sp = r.get("speedup_vs_clarabel", float("nan"))
+        lines.append(f"  {name:<22s} {r['p50_ms']:8.1f} {r['p99_ms']:8.1f} {r['max_ms']:8.1f} "
+                     f"{gap:10.2e} {sp:9.1f}")
+    lines.append(f"\n  peak memory {rep['peak_memory_mb']:.0f} MB")
+    return "\n".join(lines)
+
+
+def write_bench(rep: dict, path: str | Path) -> None:
+    from ipao.store import git_commit
+    from ipao.table_io import atomic_output
+
+    rep = {**rep, "git_commit": git_commit(),
+           "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    with atomic_output(path) as fh:
+        json.dump(rep, fh, indent=1)

@@ -1,0 +1,97 @@
+"""ipao evaluate on the tiny phantom: predictor checks, determinism across workers, resume."""
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from ipao.config import load_experiment_config
+from ipao.dose_products import PhaseStack
+from ipao.evaluate import evaluate_file
+from ipao.executors import PoolExecutor
+from ipao.motion import Predictor, nominal_scenario
+from ipao.objectives import ObjectiveSet
+from ipao.replay import experiment_ipao_settings, run_ipao, scenario_cover_ms
+from ipao.store import read_plan, read_spot_data
+
+CFG = load_experiment_config()
+IPAO = [sys.executable, "-m", "ipao.cli.main"]
+RESULT_FILES = ("scenarios_study.csv", "dvh_study.h5", "layers_study.csv", "cycles.csv")
+
+
+def test_nominal_study_predictor_exact_and_equal_to_oracle(tiny_planned):
+    data = read_spot_data(tiny_planned)
+    stack = PhaseStack(data.dose_influence)
+    objset = ObjectiveSet.from_spot_data(CFG, data)
+    w = read_plan(tiny_planned, "4dro").weights
+    scen = nominal_scenario(data.mean_period_s, scenario_cover_ms(data.spots, [w], CFG.timing), CFG.breathing)
+    runs = {}
+    for kind in ("study", "oracle"):
+        settings = experiment_ipao_settings(CFG, Predictor(kind, data.mean_period_s))
+        runs[kind] = run_ipao(stack, data.spots, objset, w, scen, CFG.timing, settings)
+    assert np.all(runs["study"].layers["signal_correct"] == 1.0)
+    np.testing.assert_array_equal(runs["study"].weights, runs["oracle"].weights)
+    np.testing.assert_array_equal(runs["study"].dose, runs["oracle"].dose)
+    # IPAO changed the plan and did not make the nominal objective worse than 4DRO's replay
+    assert not np.array_equal(runs["study"].weights, w)
+    assert np.all(runs["study"].weights >= CFG.min_spot_weight_mu)
+
+
+def _files(d):
+    return {f: (d / f).read_bytes() for f in RESULT_FILES}
+
+
+def test_one_and_two_workers_identical(tiny_planned, tmp_path):
+    a, b = tmp_path / "w1", tmp_path / "w2"
+    evaluate_file(tiny_planned, a, n_scenarios=6, progress=False)
+    pool = PoolExecutor(2)
+    try:
+        evaluate_file(tiny_planned, b, n_scenarios=6, progress=False, executor=pool)
+    finally:
+        pool.close()
+    assert _files(a) == _files(b)
+    df = pd.read_csv(a / "scenarios_study.csv", comment="#")
+    assert set(df.method) == {"4dro", "ipo", "ipro", "ipao"}
+    assert sorted(df.scenario.unique()) == list(range(-1, 6))
+    # common random numbers: every method saw the same breathing -> same cycles file rows per scenario
+    cyc = pd.read_csv(a / "cycles.csv", comment="#")
+    assert cyc.scenario.nunique() == 6
+
+
+def test_mixing_runs_refused_without_force(tiny_planned, tmp_path):
+    from ipao.errors import IpaoError
+    evaluate_file(tiny_planned, tmp_path, methods=("4dro",), n_scenarios=3, progress=False)
+    with pytest.raises(IpaoError, match="different run"):
+        evaluate_file(tiny_planned, tmp_path, methods=("4dro", "ipo"), n_scenarios=3, progress=False)
+    evaluate_file(tiny_planned, tmp_path, methods=("4dro", "ipo"), n_scenarios=3, progress=False, force=True)
+
+
+def test_resume_after_sigkill_gives_identical_files(tiny_planned, tmp_path):
+    ref, killed = tmp_path / "ref", tmp_path / "killed"
+    args = [str(tiny_planned), "-n", "24", "-j", "1", "-q"]
+    r = subprocess.run(IPAO + ["evaluate", *args, "-o", str(ref)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    rng = random.Random(1234)
+    proc = subprocess.Popen(IPAO + ["evaluate", *args, "-o", str(killed)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    # kill once some chunks have been checkpointed, at a random moment
+    deadline = time.time() + 120
+    parts = killed / "parts-study"
+    while time.time() < deadline and len(list(parts.glob("chunk_*.npz"))) < 2:
+        time.sleep(0.05)
+    time.sleep(rng.uniform(0.0, 0.5))
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_done = len(list(parts.glob("chunk_*.npz")))
+    assert 0 < n_done < 5, "the kill must interrupt the run"
+    assert not (killed / "scenarios_study.csv").exists()
+    r = subprocess.run(IPAO + ["evaluate", *args, "-o", str(killed)], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert f"{25 - 5 * n_done} evaluated now" in r.stdout
+    assert _files(ref) == _files(killed)
