@@ -24,7 +24,12 @@ def beam_model(
     analytical Bragg curve with range straggling and the model's energy spread; sigma combines
     the spot size in air with multiple Coulomb scattering in water.
     """
-    from ipao.dose import BeamModel, load_default_beam_model, water_beam_summary, water_depth_dose_curve
+    from ipao.dose import (
+        BeamModel,
+        load_default_beam_model,
+        water_beam_summary,
+        water_depth_dose_curve,
+    )
     from ipao.table_io import write_csv_atomic
 
     if not np.isfinite(energy) or energy <= 0:

@@ -1,6 +1,7 @@
 """The bad-input corpus: every case gets one line naming the problem, exit code 2, no traceback,
 and leaves no output file behind (or the existing one untouched)."""
 
+import re
 import shutil
 import subprocess
 import sys
@@ -8,9 +9,10 @@ import sys
 import h5py
 import numpy as np
 import pytest
-from synthetic import make_spot_data
 
+from ipao.dose import default_beam_model_path
 from ipao.store import Plan, write_plan, write_spot_data
+from synthetic import make_spot_data
 
 IPAO = [sys.executable, "-m", "ipao.cli.main"]
 
@@ -56,10 +58,7 @@ def _cases(good, tmp):
     neg_period.write_text('name = "X"\n[patient]\nmotion_cm = 1.0\nmean_period_s = -3.0\n'
                           "sd_period_s = 0.2\nctv_volume_cm3 = 10.0\ntarget_spots = 100\n")
     neg_sigma_model = tmp / "beam.toml"
-    src = (tmp.parents[0] / "x")  # placeholder, replaced below
-    from ipao.dose import default_beam_model_path
     text = default_beam_model_path().read_text()
-    import re
     neg_sigma_model.write_text(re.sub(r"(sigma_air_cm\s*=\s*\[)\s*([0-9.]+)", r"\1 -\2", text, count=1))
     not_h5 = tmp / "notes.h5"
     not_h5.write_text("not hdf5")
