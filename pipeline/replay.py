@@ -101,6 +101,7 @@ class IpaoSettings:
     rtol: float = 1e-9
     lower: float = 0.02
     predictor: Predictor | None = None
+    incremental: bool = True  # update the predicted rest dose, not recompute it (same result)
     record_problems: bool = False
     problems: list = field(default_factory=list)
 
@@ -144,6 +145,8 @@ def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
     rec = {k: [] for k in ("layer", "objective", "iterations", "predicted_correct",
                            "signal_correct", "solve_ms")}
     t_next = 0.0  # start time of the next layer's first spot in its field
+    predicted_dose = None
+    predicted_phase = None
     for li, sl in enumerate(slices):
         f = int(spots.field[sl.start])
         if li > 0 and spots.field[sl.start] != spots.field[sl.start - 1]:
@@ -158,10 +161,29 @@ def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
             t_pred = _times_from(spots, x, rest, t_next, timing)
             s_pred = predictor.predict(scenario, f, now, spots.field[rest], t_pred, field_end)
             m = sl.stop - sl.start
-            constant = delivered.copy()  # dose delivered so far + predicted dose beyond the layer
-            if rest.size > m:
-                stack.dose(s_pred[m:], x[rest[m:]], spots=rest[m:], out=constant)
             layer_idx = np.arange(sl.start, sl.stop)
+            if settings.incremental:
+                # keep the predicted dose of all undelivered spots and update only the spots
+                # whose predicted phase changed since the last re-optimization point
+                if predicted_dose is None:
+                    predicted_phase = np.full(n, -1, dtype=np.int8)
+                    predicted_dose = stack.dose(s_pred, x[rest], spots=rest)
+                else:
+                    old = predicted_phase[rest]
+                    moved = np.flatnonzero(old != s_pred)
+                    if moved.size:
+                        idx = rest[moved]
+                        stack.dose(old[moved], -x[idx], spots=idx, out=predicted_dose)
+                        stack.dose(s_pred[moved], x[idx], spots=idx, out=predicted_dose)
+                predicted_phase[rest] = s_pred
+                constant = delivered + predicted_dose
+                stack.dose(s_pred[:m], -x[sl], spots=layer_idx, out=constant)
+                # the layer leaves the prediction: it is delivered next
+                stack.dose(s_pred[:m], -x[sl], spots=layer_idx, out=predicted_dose)
+            else:
+                constant = delivered.copy()  # dose delivered so far + predicted dose beyond the layer
+                if rest.size > m:
+                    stack.dose(s_pred[m:], x[rest[m:]], spots=rest[m:], out=constant)
             t0 = time.perf_counter()
             res = solve_layer(objset, constant, stack, layer_idx, s_pred[:m], x[sl], settings.lower,
                               method=settings.solver, max_iter=settings.max_iter, rtol=settings.rtol)

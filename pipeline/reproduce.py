@@ -25,7 +25,6 @@ from pathlib import Path
 from ipao.fingerprint import source_fingerprint
 
 ROOT = Path(__file__).resolve().parents[1]
-STAMPS = ROOT / ".stamps"
 
 
 @dataclass
@@ -61,19 +60,18 @@ def available(module: str) -> bool:
     return importlib.util.find_spec(f"ipao.cli.{module}") is not None
 
 
-def plan_stages(phantoms: list[str], quick: bool, workers: int) -> list[Stage]:
-    data = ROOT / "data"
-    exp = data / "experiment.toml"
-    results = ROOT / ("results/quick" if quick else "results")
+def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, results: Path) -> list[Stage]:
+    exp = ROOT / "data" / "experiment.toml"
     stages: list[Stage] = []
-    scen = ["--scenarios", "8"] if quick else []
+    scen = ["--scenarios", "20"] if quick else []
     budget = ["--budget", "study"]
     for ph in phantoms:
         h5 = data / f"{ph}.h5"
-        cfg = data / "phantoms" / f"{ph}.toml"
+        cfg = ROOT / "data" / "phantoms" / f"{ph}.toml"
         stages.append(Stage(f"generate {ph}", "generate",
-                            ["generate", "--phantom", ph, "--out", str(data)],
-                            [cfg, data / "beam_model.toml"], [h5]))
+                            ["generate", "--phantom", ph, "--out", str(data), "--figures", str(results),
+                             "--quiet"],
+                            [cfg, ROOT / "data" / "beam_model.toml"], [h5]))
         stages.append(Stage(f"optimize {ph}", "optimize",
                             ["optimize", str(h5), "--method", "all", *budget, "--config", str(exp)],
                             [h5, exp], [h5]))
@@ -81,9 +79,10 @@ def plan_stages(phantoms: list[str], quick: bool, workers: int) -> list[Stage]:
             methods = "4dro,ipo,ipro,ipao" if pred == "study" else "ipao"
             stages.append(Stage(f"evaluate {ph} ({pred})", "evaluate",
                                 ["evaluate", str(h5), "--methods", methods, "--predictor", pred,
-                                 "--workers", str(workers), "--out", str(results / ph), *scen],
+                                 "--workers", str(workers), "--out", str(results / ph), "--force",
+                                 "--quiet", *scen],
                                 [h5, exp], [results / ph]))
-    stages.append(Stage("report", "report", ["report", str(results)],
+    stages.append(Stage("report", "report", ["report", str(results), "--spot-dir", str(data)],
                         [results / ph for ph in phantoms], [results]))
     return stages
 
@@ -94,10 +93,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="tiny phantom, few scenarios")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--force", action="store_true", help="re-run every stage")
+    ap.add_argument("--data", type=Path, default=ROOT / "data", help="where spot-data files go")
+    ap.add_argument("--results", type=Path, default=None,
+                    help="where results go (default results/, or results/quick with --quick)")
     args = ap.parse_args(argv)
     phantoms = ["tiny"] if args.quick else args.phantoms
-    stages = plan_stages(phantoms, args.quick, args.workers)
-    STAMPS.mkdir(exist_ok=True)
+    results = args.results or (ROOT / ("results/quick" if args.quick else "results"))
+    stamps = results / ".stamps"
+    stages = plan_stages(phantoms, args.quick, args.workers, args.data.resolve(), results.resolve())
+    stamps.mkdir(parents=True, exist_ok=True)
     source = source_fingerprint()
     timings: list[tuple[str, str, float]] = []
     missing: list[str] = []
@@ -108,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             missing.append(st.name)
             timings.append((st.name, "missing (not implemented in this version)", 0.0))
             continue
-        stamp = STAMPS / (hashlib.sha1(st.name.encode()).hexdigest()[:12] + ".json")
+        stamp = stamps / (hashlib.sha1(st.name.encode()).hexdigest()[:12] + ".json")
         fp = fingerprint(st, source)
         if not args.force and stamp.exists() and json.loads(stamp.read_text()).get("fingerprint") == fp \
                 and all(p.exists() for p in st.outputs):
@@ -130,8 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, status, dt in timings:
         print(f"  {name:<34s} {status:<42s} {dt:8.1f} s")
     print(f"  {'total':<34s} {'':<42s} {total:8.1f} s")
-    out = ROOT / ("results/quick" if args.quick else "results")
-    print(f"\ntables and figures: {out}/")
+    print(f"\ntables and figures: {results}/ (figures in {results}/figures/)")
     if missing:
         print("\nnot yet available in this version of ipao (see the open issues): "
               + ", ".join(sorted({m.split()[0] for m in missing})))

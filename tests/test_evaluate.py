@@ -95,3 +95,25 @@ def test_resume_after_sigkill_gives_identical_files(tiny_planned, tmp_path):
     assert r.returncode == 0, r.stderr
     assert f"{25 - 5 * n_done} evaluated now" in r.stdout
     assert _files(ref) == _files(killed)
+
+
+def test_incremental_rest_dose_equals_straightforward(tiny_planned):
+    """The incremental predicted-dose update changes nothing beyond floating-point noise."""
+    from ipao.motion import CycleSampler
+
+    data = read_spot_data(tiny_planned)
+    stack = PhaseStack(data.dose_influence)
+    objset = ObjectiveSet.from_spot_data(CFG, data)
+    w = read_plan(tiny_planned, "4dro").weights
+    sampler = CycleSampler(data.mean_period_s, data.sd_period_s, CFG.breathing, CFG.seeds.evaluation, data.name)
+    cover = scenario_cover_ms(data.spots, [w], CFG.timing)
+    for i in range(3):
+        scen = sampler.scenario(i, cover)
+        out = []
+        for incremental in (True, False):
+            settings = experiment_ipao_settings(CFG, Predictor("study", data.mean_period_s))
+            settings.incremental = incremental
+            out.append(run_ipao(stack, data.spots, objset, w, scen, CFG.timing, settings))
+        np.testing.assert_allclose(out[0].weights, out[1].weights, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(out[0].dose, out[1].dose, rtol=1e-7, atol=1e-10)
+        np.testing.assert_array_equal(out[0].phases, out[1].phases)
