@@ -1,0 +1,63 @@
+"""``ipao optimize``: 4DRO, IPO and IPRO plans -> /plans/<method> of the spot-data file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from ipao.cli.common import user_errors
+from ipao.config import DEFAULT_EXPERIMENT
+
+
+def format_summary(summary: dict) -> str:
+    """The summary table: objective terms per method, nominal scenario and worst phase."""
+    names = summary["term_names"]
+    comp = summary["comparison"]
+    head = ["method", "scenario"] + names + ["total"]
+    rows = []
+    for method, v in comp.items():
+        rows.append([method, "nominal"] + [f"{t:.4g}" for t in v["nominal_terms"]]
+                    + [f"{v['nominal']:.4g}"])
+        rows.append([method, f"worst phase ({v['worst_phase_index']})"]
+                    + [f"{t:.4g}" for t in v["worst_phase_terms"]] + [f"{v['worst_phase']:.4g}"])
+    widths = [max(len(str(r[i])) for r in [head] + rows) for i in range(len(head))]
+    lines = ["  ".join(str(c).rjust(w) if i > 1 else str(c).ljust(w)
+                       for i, (c, w) in enumerate(zip(r, widths, strict=True)))
+             for r in [head] + rows]
+    lines.insert(1, "-" * len(lines[0]))
+    info = []
+    for m, v in summary["methods"].items():
+        how = "reused stored plan" if v.get("reused") else \
+            f"{v['iterations']} iterations, {v['wall_s']:.2f} s"
+        info.append(f"{m}: {how}")
+    worst = ", ".join(f"{m} {v['ipro_worst']:.4g}" for m, v in comp.items())
+    return "\n".join([f"budget: {summary['budget']}; " + "; ".join(info), *lines,
+                      f"worst case over IPRO's scenarios: {worst}"])
+
+
+@user_errors
+def optimize(
+    path: Path = typer.Argument(..., help="Spot-data HDF5 file (from `ipao generate` or your TPS)."),
+    method: str = typer.Option("all", "--method", "-m",
+                               help="4dro | ipo | ipro | all (or a comma-separated list)."),
+    budget: str = typer.Option(
+        "default", "--budget", "-b",
+        help="study (the source study's iteration counts) | converge (to budgets.converge_rtol) "
+             "| default (= budgets.default of the config, 'study' as shipped)."),
+    config: Path = typer.Option(DEFAULT_EXPERIMENT, "--config", "-c",
+                                help="Experiment configuration (TOML)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bars."),
+) -> None:
+    """Optimize 4DRO, IPO and IPRO plans and store them in the spot-data file.
+
+    IPO and IPRO start from the 4DRO weights (a stored 4DRO plan with the same configuration
+    and budget is reused, else 4DRO runs first).
+    """
+    from ipao.config import load_experiment_config
+    from ipao.optimize.run import optimize_file, parse_methods
+
+    methods = parse_methods(method)  # validate before reading anything
+    cfg = load_experiment_config(config)
+    summary = optimize_file(path, methods, budget, cfg, progress=progress)
+    typer.echo(format_summary(summary))

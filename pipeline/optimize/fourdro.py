@@ -1,0 +1,123 @@
+"""4DRO: conventional 4D robust optimisation over the 10 phases (method.md section 6).
+
+Problem (exact form)::
+
+    min_{x >= l}  max_s R(P^s x) + N(P^ref x)
+
+with R the robust terms (objectives 1-2), N the non-robust terms (3-5), P^s the dose-influence
+matrix of phase s (the whole plan delivered in phase s), ref the reference phase of the spot data.
+
+Formulation solved: a smooth approximation with continuation. The maximum is replaced by the
+log-sum-exp ``mu log sum_s exp(R_s / mu)``, which is convex, C^1 and over-estimates the maximum
+by at most ``mu log 10``; L-BFGS-B (own relative stopping test) minimises it for a decreasing
+sequence of temperatures ``mu = eps * max_s R_s(x)`` (eps relative to the current worst robust
+value, fixed within a stage), each stage warm-started from the last. The true worst-phase
+objective of the result exceeds the exact minimax optimum by at most ``mu log 10`` plus the
+last stage's own sub-optimality. As a computable certificate we store, per stage,
+``max_s R_s - sum_s lambda_s R_s`` (lambda = the softmax weights): at a stationary point of the
+smoothed problem x minimises the lambda-weighted problem, whose optimum is a lower bound of the
+minimax, so this is the duality gap up to the stage's stationarity error.
+
+Budgets: ``study`` = 40 L-BFGS-B iterations in one stage at eps = 1e-2. (Measured on P101 from
+the uniform start, true worst-phase objective after 40 iterations: one stage at eps = 1e-2
+0.146; 3e-2: 0.157; 3e-3: 0.150; 1e-3: 0.454; 20 + 20 iterations at 1e-2 then 1e-3: 0.311, since
+a restart discards L-BFGS-B's curvature memory; power means / p-norms were worse too. The
+converged optimum is 0.0622: 40 iterations are far from convergence, as in the source study.)
+``converge`` = eps = 1e-1 ... 1e-6, each stage to the relative tolerance, stopping early when the
+certificate is below ``rtol`` times the objective.
+
+Start: every spot the same weight, chosen so the mean CTV dose of the reference phase is the
+prescription (:func:`ipao.optimize.common.uniform_start`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ipao.dose_products import PhaseStack
+from ipao.objectives import ObjectiveSet
+from ipao.optimize.common import Budget
+from ipao.optimize.problem import LogSumExp, Max, RobustRows, ScenarioSet
+from ipao.optimize.solvers import lbfgsb
+
+STUDY_STAGES = ((1e-2, 1.0),)  # (eps, share of the iteration budget)
+CONVERGE_EPS = (1e-1, 1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
+
+
+@dataclass
+class FourDROResult:
+    x: np.ndarray
+    objective: float                 # true worst-phase objective max_s R_s + N
+    robust_per_phase: np.ndarray     # R(P^s x) for every phase
+    iterations: int
+    wall_s: float
+    history: np.ndarray              # true worst-phase objective after every iteration
+    smooth_history: np.ndarray       # the smoothed objective after every iteration
+    stage_eps: np.ndarray
+    stage_iterations: np.ndarray
+    stage_certificate: np.ndarray    # max_s R_s - sum lambda_s R_s at the end of each stage
+    extra: dict = field(default_factory=dict)
+
+
+def fourdro_problem(stack: PhaseStack, objset: ObjectiveSet, reference_phase: int,
+                    aggregate=None, robust_rows: RobustRows | None = None) -> ScenarioSet:
+    """The 4DRO objective as a :class:`ScenarioSet` of the static phase doses."""
+    return ScenarioSet(stack, objset, list(range(stack.n_phases)), reference_phase,
+                       Max() if aggregate is None else aggregate, robust_rows)
+
+
+def fourdro(stack: PhaseStack, objset: ObjectiveSet, reference_phase: int, lower: float,
+            x0: np.ndarray, budget: Budget,
+            on_iter: Callable[[np.ndarray, float], None] | None = None,
+            robust_rows: RobustRows | None = None) -> FourDROResult:
+    """Run 4DRO from ``x0`` (see the module docstring for the formulation).
+
+    ``robust_rows`` (built here when not given) speeds up the nine non-reference phases.
+    """
+    t0 = time.perf_counter()
+    rr = RobustRows(stack, objset) if robust_rows is None else robust_rows
+    prob = fourdro_problem(stack, objset, reference_phase, robust_rows=rr)
+    x = np.maximum(np.asarray(x0, dtype=np.float64), lower)
+    if budget.converge:
+        stages = [(e, budget.max_iterations) for e in CONVERGE_EPS]
+    else:
+        total = budget.fourdro_iterations
+        stages, used = [], 0
+        for i, (e, share) in enumerate(STUDY_STAGES):
+            k = total - used if i == len(STUDY_STAGES) - 1 else int(round(share * total))
+            stages.append((e, k))
+            used += k
+    hist, smooth, s_eps, s_it, s_cert = [], [], [], [], []
+    iterations = 0
+
+    def record(xi, f):
+        smooth.append(f)
+        hist.append(prob.worst_case(xi))
+        if on_iter is not None:
+            on_iter(xi, hist[-1])
+
+    for eps, k in stages:
+        if k <= 0:
+            continue
+        rs = prob.robust_values(x)
+        mu = eps * max(float(np.max(rs)), 1e-300)
+        prob.aggregate = LogSumExp(mu)
+        res = lbfgsb(prob.value_grad, x, lower, max_iter=k, rtol=budget.rtol, on_iter=record)
+        x = res.x
+        iterations += res.iterations
+        rs = prob.robust_values(x)
+        lam = LogSumExp(mu).weights(rs)
+        cert = float(np.max(rs) - lam @ rs)
+        s_eps.append(eps)
+        s_it.append(res.iterations)
+        s_cert.append(cert)
+        if budget.converge and cert <= budget.rtol * prob.worst_case(x):
+            break
+    prob.aggregate = Max()
+    return FourDROResult(x, prob.worst_case(x), prob.robust_values(x), iterations,
+                         time.perf_counter() - t0, np.array(hist), np.array(smooth),
+                         np.array(s_eps), np.array(s_it, dtype=np.int64), np.array(s_cert))

@@ -1,0 +1,103 @@
+"""The per-layer IPAO subproblem (method.md section 6).
+
+At a re-optimisation point the controller minimises
+
+    f(d_const + sum_{k in next layer} p_k^{s_k} x_k),   x >= l,
+
+over the next layer's weights, with ``d_const`` the dose already delivered plus the predicted
+dose of the spots beyond the next layer, and ``s_k`` the predicted phases. It must run inside
+the beam-off time of an energy switch (1230 ms).
+
+Methods (:func:`solve_layer`):
+
+* ``"newton"`` (default, the fast exact one): :func:`ipao.optimize.solvers.projected_newton` on
+  the layer's columns extracted once and restricted to the rows they touch; each iteration
+  solves the box QP on the small dense generalised Hessian exactly;
+* ``"lbfgs"``: L-BFGS-B (own relative stopping test) on the same restricted problem;
+* ``"clarabel"``: the exact cvxpy + Clarabel model (:func:`ipao.optimize.reference.solve_layer_exact`),
+  slow, for reference.
+
+All three use the same objective code (:class:`ipao.objectives.ObjectiveSet`, restricted).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ipao.dose_products import PhaseStack
+from ipao.errors import IpaoError
+from ipao.objectives import ObjectiveSet
+from ipao.optimize.problem import LayerProblem
+from ipao.optimize.solvers import lbfgsb, projected_newton
+
+LAYER_METHODS = ("newton", "lbfgs", "clarabel")
+
+
+@dataclass
+class LayerResult:
+    """Solution of one layer subproblem.
+
+    Attributes
+    ----------
+    x : (m,) float64
+        The layer's weights (MU), all >= the lower bound.
+    objective : float
+        Full objective f at the solution (all voxels, the constant dose included).
+    iterations : int
+    wall_s : float
+        Wall time including the extraction of the layer's columns.
+    solver : str
+    """
+
+    x: np.ndarray
+    objective: float
+    iterations: int
+    wall_s: float
+    solver: str
+
+
+def solve_layer(objset: ObjectiveSet, constant_dose: np.ndarray, stack: PhaseStack,
+                layer_spots: np.ndarray, layer_phases: np.ndarray, x0: np.ndarray,
+                lower: float, method: str = "newton", max_iter: int | None = None,
+                rtol: float | None = 1e-10) -> LayerResult:
+    """Minimise the objective over one layer's weights with the rest of the dose fixed.
+
+    Parameters
+    ----------
+    objset : ObjectiveSet
+        The whole objective (all terms) on the full dose vector.
+    constant_dose : (n_vox,) float64
+        Dose that does not depend on the layer's weights, Gy.
+    stack : PhaseStack
+    layer_spots : (m,) int
+        Spot indices of the layer.
+    layer_phases : (m,) int
+        (Predicted) phase of every layer spot.
+    x0 : (m,) float
+        Start (current planned weights of the layer).
+    lower : float
+        Minimum spot weight l, MU.
+    method : ``"newton"`` | ``"lbfgs"`` | ``"clarabel"``
+    max_iter : int, optional
+        Iteration budget (the study's is ``budgets.ipao_layer_iterations``); ``None``: to tolerance.
+    rtol : float
+        Relative objective decrease at which the iterative methods stop.
+    """
+    if method not in LAYER_METHODS:
+        raise IpaoError(f"unknown layer solver '{method}' (known: {', '.join(LAYER_METHODS)})")
+    t0 = time.perf_counter()
+    rtol = 1e-10 if rtol is None else rtol
+    x0 = np.asarray(x0, dtype=np.float64)
+    if method == "clarabel":
+        from ipao.optimize.reference import solve_layer_exact
+        x, f = solve_layer_exact(objset, constant_dose, stack, layer_spots, layer_phases, lower)
+        return LayerResult(x, f, 0, time.perf_counter() - t0, "clarabel")
+    prob = LayerProblem(objset, constant_dose, stack, layer_spots, layer_phases)
+    if method == "newton":
+        res = projected_newton(prob, x0, lower, max_iter=max_iter, rtol=rtol)
+    else:
+        res = lbfgsb(prob.value_grad, x0, lower, max_iter=max_iter or 10000, rtol=rtol)
+    return LayerResult(res.x, res.fun, res.iterations, time.perf_counter() - t0, method)

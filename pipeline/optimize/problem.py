@@ -1,0 +1,385 @@
+"""The chain rule through the dose-influence matrices, in one place.
+
+An objective of :mod:`ipao.objectives` is a function of a dose vector; the optimizers need it as a
+function of the spot weights x (MU). Three kinds of dose appear:
+
+* **fixed timing** (IPO, one IPRO scenario, the IPAO layer problem): every spot k has a fixed
+  phase s_k, ``d(x) = c + sum_k p_k^{s_k} x_k`` (c: a constant dose, e.g. already delivered);
+* **static phase doses** (4DRO): ``d_s(x) = P^s x`` for every phase s, as if the whole plan were
+  delivered in phase s;
+* **scenario sets** (IPRO): one fixed-timing dose per breathing scenario.
+
+:class:`FixedTiming` is the first; :class:`ScenarioSet` is the other two: the robust terms are
+evaluated on every scenario's dose and aggregated (maximum, log-sum-exp, power mean), the
+non-robust terms on one designated nominal scenario. :class:`LayerProblem` is a fixed-timing
+problem on one energy layer's spots with the rest of the dose constant, with the layer's columns
+extracted once and restricted to the rows they touch (for the dense Newton methods).
+
+All products go through :class:`ipao.dose_products.PhaseStack` (float32 storage, float64
+accumulation). Gradients are ``g = P_mixed^T grad_d`` with ``P_mixed`` never built.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+import scipy.sparse as sp
+
+from ipao.dose_products import PhaseStack
+from ipao.objectives import ObjectiveSet
+
+
+@numba.njit(cache=True, nogil=True)
+def _gram_rows(indptr, indices, data, rows, weights, H):
+    """``H += sum_r weights_r a_r a_r^T`` over CSR rows ``rows`` (dense H, upper and lower)."""
+    for t in range(rows.size):
+        r = rows[t]
+        w = weights[t]
+        a, b = indptr[r], indptr[r + 1]
+        for p in range(a, b):
+            j = indices[p]
+            wj = w * data[p]
+            for q in range(a, b):
+                H[j, indices[q]] += wj * data[q]
+
+
+# --------------------------------------------------------------------------------------------
+# aggregation of per-scenario robust values
+# --------------------------------------------------------------------------------------------
+
+
+class Max:
+    """The true worst case ``max_j f_j`` (non-smooth; for evaluation and the exact reference)."""
+
+    name = "max"
+
+    def value(self, f: np.ndarray) -> float:
+        return float(np.max(f))
+
+    def weights(self, f: np.ndarray) -> np.ndarray:
+        w = np.zeros(f.size)
+        w[int(np.argmax(f))] = 1.0
+        return w
+
+
+class LogSumExp:
+    """Smooth maximum ``mu log sum_j exp(f_j / mu)``; ``max <= LSE <= max + mu log S``."""
+
+    name = "logsumexp"
+
+    def __init__(self, mu: float):
+        if not mu > 0:
+            raise ValueError("log-sum-exp temperature must be > 0")
+        self.mu = float(mu)
+
+    def value(self, f: np.ndarray) -> float:
+        m = float(np.max(f))
+        return m + self.mu * float(np.log(np.sum(np.exp((f - m) / self.mu))))
+
+    def weights(self, f: np.ndarray) -> np.ndarray:
+        e = np.exp((f - np.max(f)) / self.mu)
+        return e / e.sum()
+
+
+class PowerMean:
+    """Power mean ``(sum_j f_j^p / S)^(1/p)`` of non-negative values (IPRO, method.md section 6).
+
+    ``S^(-1/p) max <= M_p <= max``.
+    """
+
+    name = "powermean"
+
+    def __init__(self, p: float):
+        if not p >= 1:
+            raise ValueError("power-mean exponent must be >= 1")
+        self.p = float(p)
+
+    def value(self, f: np.ndarray) -> float:
+        m = float(np.max(f))
+        if m <= 0.0:
+            return 0.0
+        return m * float(np.mean((f / m) ** self.p)) ** (1.0 / self.p)
+
+    def weights(self, f: np.ndarray) -> np.ndarray:
+        m = self.value(f)
+        if m <= 0.0:
+            return np.zeros(f.size)
+        return (f / m) ** (self.p - 1.0) / f.size
+
+
+# --------------------------------------------------------------------------------------------
+# problems
+# --------------------------------------------------------------------------------------------
+
+
+class FixedTiming:
+    """f(c + sum_k p_k^{s_k} x_k) for fixed phases s_k.
+
+    Parameters
+    ----------
+    stack : PhaseStack
+    objset : ObjectiveSet
+        On the full dose vector (n_vox,).
+    phases : (m,) int or int
+        Phase of every spot in ``spots`` (a scalar: all in that phase).
+    spots : (m,) int, optional
+        Spot indices that are variables (default all spots of the stack).
+    constant : (n_vox,) float, optional
+        Dose that does not depend on the variables (default 0).
+    """
+
+    def __init__(self, stack: PhaseStack, objset: ObjectiveSet, phases, spots=None,
+                 constant: np.ndarray | None = None):
+        self.stack = stack
+        self.objset = objset
+        self.spots = np.arange(stack.n_spots) if spots is None else np.asarray(spots, np.int64)
+        self.phases = np.broadcast_to(np.asarray(phases, dtype=np.int64), self.spots.shape).copy()
+        self.constant = None if constant is None else np.asarray(constant, dtype=np.float64)
+        self.n = self.spots.size
+
+    def dose(self, x: np.ndarray) -> np.ndarray:
+        out = np.zeros(self.stack.n_vox) if self.constant is None else self.constant.copy()
+        return self.stack.dose(self.phases, x, self.spots, out=out)
+
+    def terms(self, x: np.ndarray) -> np.ndarray:
+        return self.objset.term_values(self.dose(x))
+
+    def value(self, x: np.ndarray) -> float:
+        return self.objset.value(self.dose(x))
+
+    def value_grad(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        f, _, gd = self.objset.evaluate(self.dose(x))
+        return f, self.stack.project(self.phases, gd, self.spots)
+
+    def hessp(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Generalised Hessian-vector product ``P^T diag(h(d(x))) P v``."""
+        h = self.objset.hess_diag(self.dose(x))
+        pv = self.stack.dose(self.phases, v, self.spots)
+        return self.stack.project(self.phases, h * pv, self.spots)
+
+
+class RobustRows:
+    """The dose-influence stack restricted to the rows the robust terms see.
+
+    In 4DRO and IPRO only one scenario needs the full dose (the non-robust terms are evaluated
+    on the nominal one); every other scenario needs the dose on the CTV+1cm rows only. Products
+    with this restricted stack skip the entrance and exit paths (on the P101 phantom about a
+    third of the nonzeros remain). Build it once per run: it copies those rows of every phase.
+
+    Attributes
+    ----------
+    rows : (n_rows,) int64
+        Union of the robust terms' rows.
+    stack : PhaseStack
+        The stack on those rows (n_rows, n_spots) per phase.
+    robust : ObjectiveSet
+        The robust terms on the restricted dose vector (values identical to the full ones).
+    """
+
+    def __init__(self, stack: PhaseStack, objset: ObjectiveSet):
+        robust = objset.subset(True)
+        rows = (np.unique(np.concatenate([t.rows for t in robust.terms]))
+                if len(robust) else np.zeros(0, dtype=np.int64))
+        self.rows = rows
+        self.stack = PhaseStack([stack.phase_matrix(p)[rows, :] for p in range(stack.n_phases)])
+        self.robust = robust.restrict(rows, np.zeros(stack.n_vox))
+        self.n_vox = stack.n_vox
+
+
+class ScenarioSet:
+    """Robust terms aggregated over scenarios plus non-robust terms on the nominal one.
+
+        F(x) = A_j( R(d_j(x)) ) + N(d_{nominal}(x))
+
+    with ``R`` the robust terms, ``N`` the non-robust terms, ``A`` an aggregator
+    (:class:`Max`, :class:`LogSumExp`, :class:`PowerMean`) and ``d_j`` the fixed-timing dose of
+    scenario j. The gradient is ``sum_j a_j P_j^T grad R(d_j) + P_nom^T grad N(d_nom)`` with
+    ``a = dA/df``, one projection per scenario.
+
+    Parameters
+    ----------
+    stack : PhaseStack
+    objset : ObjectiveSet
+        All terms; the ``robust`` flag of each term splits it.
+    scenario_phases : list of (n_spots,) int arrays or ints
+        Phase of every spot per scenario (an int: the static dose of that phase, 4DRO).
+    nominal : int
+        Index into ``scenario_phases`` of the scenario the non-robust terms are evaluated on.
+    aggregate : aggregator
+    robust_rows : RobustRows, optional
+        When given, the scenarios other than the nominal one are computed on the robust rows
+        only (same values and gradients, fewer nonzeros visited).
+    """
+
+    def __init__(self, stack: PhaseStack, objset: ObjectiveSet, scenario_phases, nominal: int,
+                 aggregate, robust_rows: RobustRows | None = None):
+        self.stack = stack
+        self.robust = objset.subset(True)
+        self.nonrobust = objset.subset(False)
+        self.objset = objset
+        n = stack.n_spots
+        self.phases = [np.broadcast_to(np.asarray(p, dtype=np.int64), (n,))
+                       for p in scenario_phases]
+        self.nominal = int(nominal)
+        self.aggregate = aggregate
+        self.view = robust_rows
+        self.n = n
+        self._cache: tuple[np.ndarray, dict] | None = None
+
+    @property
+    def n_scenarios(self) -> int:
+        return len(self.phases)
+
+    def dose(self, x: np.ndarray, j: int) -> np.ndarray:
+        """Full dose (n_vox,) of scenario j."""
+        return self.stack.dose(self.phases[j], x)
+
+    def _robust_eval(self, x: np.ndarray, j: int, grad: bool):
+        if self.view is None:
+            return self.robust.evaluate(self.dose(x, j), grad)
+        return self.view.robust.evaluate(self.view.stack.dose(self.phases[j], x), grad)
+
+    def _evaluate(self, x: np.ndarray, grad: bool) -> dict:
+        if self._cache is not None and np.array_equal(self._cache[0], x) \
+                and (not grad or self._cache[1]["grad_d"] is not None):
+            return self._cache[1]
+        rob = []
+        for j in range(self.n_scenarios):
+            if j == self.nominal:
+                d_nom = self.dose(x, j)
+                rob.append(self.robust.evaluate(d_nom, grad))
+            else:
+                rob.append(self._robust_eval(x, j, grad))
+        nom = self.nonrobust.evaluate(d_nom, grad)
+        out = {"robust": np.array([r[0] for r in rob]),
+               "robust_terms": np.array([r[1] for r in rob]).reshape(len(rob), -1),
+               "nonrobust": nom[0], "nonrobust_terms": nom[1],
+               "grad_d": [r[2] for r in rob] if grad else None, "grad_nom": nom[2]}
+        self._cache = (x.copy(), out)
+        return out
+
+    def value(self, x: np.ndarray) -> float:
+        e = self._evaluate(np.asarray(x, dtype=np.float64), False)
+        return self.aggregate.value(e["robust"]) + e["nonrobust"]
+
+    def value_grad(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        x = np.asarray(x, dtype=np.float64)
+        e = self._evaluate(x, True)
+        a = self.aggregate.weights(e["robust"])
+        g = np.zeros(self.n)
+        for j in range(self.n_scenarios):
+            if j == self.nominal:
+                g += self.stack.project(self.phases[j], a[j] * e["grad_d"][j] + e["grad_nom"])
+            elif a[j] != 0.0:
+                st = self.stack if self.view is None else self.view.stack
+                g += st.project(self.phases[j], a[j] * e["grad_d"][j])
+        return self.aggregate.value(e["robust"]) + e["nonrobust"], g
+
+    def robust_values(self, x: np.ndarray) -> np.ndarray:
+        """Robust objective (sum of robust terms) of every scenario, (S,)."""
+        return self._evaluate(np.asarray(x, dtype=np.float64), False)["robust"].copy()
+
+    def worst_case(self, x: np.ndarray) -> float:
+        """The true objective ``max_j R(d_j) + N(d_nom)``."""
+        e = self._evaluate(np.asarray(x, dtype=np.float64), False)
+        return float(np.max(e["robust"])) + e["nonrobust"]
+
+    def worst_terms(self, x: np.ndarray) -> tuple[int, np.ndarray]:
+        """Index of the worst scenario and all terms there (robust: worst; non-robust: nominal),
+        in the order of ``objset``."""
+        e = self._evaluate(np.asarray(x, dtype=np.float64), False)
+        j = int(np.argmax(e["robust"]))
+        out = np.zeros(len(self.objset))
+        mask = self.objset.robust_mask
+        out[mask] = e["robust_terms"][j]
+        out[~mask] = e["nonrobust_terms"]
+        return j, out
+
+
+class LayerProblem:
+    """One energy layer's weights with the rest of the dose held constant (IPAO subproblem).
+
+        f(x) = F(c + sum_{k in layer} p_k^{s_k} x_k)
+
+    The layer's columns are extracted once (``PhaseStack.submatrix``) and restricted to the rows
+    they touch; the objective is restricted to those rows with the untouched rows' contribution
+    kept as a constant (:meth:`ObjectiveSet.restrict`), so values are those of the full problem.
+
+    Attributes
+    ----------
+    A : (n_rows, m) CSR float64
+        The layer's dose-influence columns on the touched rows.
+    rows : (n_rows,) int64
+        The touched rows (indices into the full dose vector).
+    local : ObjectiveSet
+        The objective on the touched rows (with constant offsets).
+    c : (n_rows,) float64
+        The constant dose on the touched rows.
+    """
+
+    def __init__(self, objset: ObjectiveSet, constant_dose: np.ndarray, stack: PhaseStack,
+                 spots: np.ndarray, phases: np.ndarray):
+        self.spots = np.asarray(spots, dtype=np.int64)
+        self.phases = np.broadcast_to(np.asarray(phases, dtype=np.int64), self.spots.shape)
+        full = stack.submatrix(self.spots, self.phases)
+        touched = np.zeros(stack.n_vox, dtype=bool)
+        touched[full.indices] = True
+        rows = np.flatnonzero(touched)
+        remap = np.full(stack.n_vox, -1, dtype=np.int64)
+        remap[rows] = np.arange(rows.size)
+        A = sp.csc_array((full.data, remap[full.indices].astype(np.int32), full.indptr),
+                         shape=(rows.size, self.spots.size))
+        self.A = A.tocsr()
+        self.AT = A.T.tocsr()  # (m, n_rows): fast gradient products
+        self.rows = rows
+        constant_dose = np.asarray(constant_dose, dtype=np.float64)
+        self.c = constant_dose[rows].copy()
+        self.local = objset.restrict(rows, constant_dose)
+        self.n = self.spots.size
+        self._h: np.ndarray | None = None  # hess_diag of the last Hessian (incremental update)
+        self._H: np.ndarray | None = None
+
+    def dose(self, x: np.ndarray) -> np.ndarray:
+        """Dose on the touched rows, (n_rows,)."""
+        return self.c + self.A @ x
+
+    def value(self, x: np.ndarray) -> float:
+        return self.local.value(self.dose(x))
+
+    def terms(self, x: np.ndarray) -> np.ndarray:
+        return self.local.term_values(self.dose(x))
+
+    def value_grad(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        f, _, gd = self.local.evaluate(self.dose(x))
+        return f, self.AT @ gd
+
+    def hessp(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        h = self.local.hess_diag(self.dose(x))
+        return self.AT @ (h * (self.A @ v))
+
+    def hessian(self, x: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        """Dense generalised Hessian ``A^T diag(h) A`` (m, m), from the active rows only.
+
+        The last Hessian is kept with its ``h``; the next call adds only the rows whose ``h``
+        changed (near convergence a handful), ``H += A_c^T diag(dh) A_c``. Returns a copy.
+        """
+        d = self.dose(x) if d is None else d
+        h = self.local.hess_diag(d)
+        if self._h is None:
+            rows = np.flatnonzero(h != 0.0)
+            dh = h[rows]
+            self._H = np.zeros((self.n, self.n))
+        else:
+            rows = np.flatnonzero(h != self._h)
+            dh = h[rows] - self._h[rows]
+        if rows.size:
+            _gram_rows(self.A.indptr, self.A.indices, self.A.data, rows, dh, self._H)
+        self._h = h
+        return self._H.copy()
+
+    def line(self, d: np.ndarray, u: np.ndarray, alpha: float) -> tuple[float, float, float]:
+        """Value, first and second derivative of ``alpha -> F(d + alpha u)`` at ``alpha``."""
+        da = d + alpha * u
+        f, _, gd = self.local.evaluate(da)
+        h = self.local.hess_diag(da)
+        return f, float(gd @ u), float(u @ (h * u))

@@ -1,0 +1,245 @@
+"""Orchestration of the plan optimizers, as ``ipao optimize`` runs them.
+
+:func:`optimize_file` reads a spot-data file, runs 4DRO first when another method needs its
+weights (or reuses a stored 4DRO plan made with the same configuration and budget), then IPO and
+IPRO from the 4DRO weights, and stores every plan under ``/plans/<method>`` of the same file with
+its history and provenance. :func:`plan_objectives` gives the numbers that compare the methods:
+the objective in the nominal scenario, in the worst phase (the 4DRO objective) and the worst
+case over IPRO's scenarios.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+from ipao.config import ExperimentConfig, config_hash
+from ipao.dose_products import PhaseStack
+from ipao.errors import IpaoError, StoreError
+from ipao.objectives import ObjectiveSet
+from ipao.optimize.common import Budget, ipro_timing, nominal_timing, uniform_start
+from ipao.optimize.fourdro import FourDROResult, fourdro, fourdro_problem
+from ipao.optimize.ipo import ipo
+from ipao.optimize.ipro import ipro, ipro_problem
+from ipao.optimize.problem import FixedTiming, RobustRows
+from ipao.store import Plan, SpotData, provenance, read_plan, read_spot_data, write_plan
+
+METHODS = ("4dro", "ipo", "ipro")
+
+
+def parse_methods(text: str | Iterable[str]) -> list[str]:
+    """``"all"``, one method or a comma-separated list -> methods in run order.
+
+    Raises :class:`IpaoError` (one line) for an unknown name.
+    """
+    items = [t.strip().lower() for t in (text.split(",") if isinstance(text, str) else text)]
+    items = [t for t in items if t]
+    if not items:
+        raise IpaoError(f"no method given (known: {'|'.join(METHODS)}|all)")
+    out: set[str] = set()
+    for t in items:
+        if t == "all":
+            out.update(METHODS)
+        elif t in METHODS:
+            out.add(t)
+        else:
+            raise IpaoError(f"unknown method '{t}' (known: {'|'.join(METHODS)}|all)")
+    return [m for m in METHODS if m in out]
+
+
+def check_weights(x: np.ndarray, cfg: ExperimentConfig, method: str) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    if not np.all(np.isfinite(x)):
+        raise RuntimeError(f"{method}: non-finite weights")  # a bug, not a user error
+    # rounding in a solver may leave a weight an ulp below the bound
+    x = np.maximum(x, cfg.min_spot_weight_mu)
+    return x
+
+
+# --------------------------------------------------------------------------------------------
+# comparison of plans
+# --------------------------------------------------------------------------------------------
+
+
+def plan_objectives(data: SpotData, cfg: ExperimentConfig, plans: dict[str, np.ndarray],
+                    stack: PhaseStack | None = None, objset: ObjectiveSet | None = None,
+                    robust_rows: RobustRows | None = None) -> dict[str, dict]:
+    """Objective numbers of each plan, for comparing methods.
+
+    Per method:
+
+    * ``nominal``: total objective of the 4D dose in the nominal scenario, with the plan's own
+      timing (``nominal_terms``: per term);
+    * ``worst_phase``: the 4DRO objective, max over phases of the robust terms of the static
+      phase dose plus the non-robust terms of the reference phase (``worst_phase_terms``: per
+      term, robust ones in the worst phase; ``worst_phase_index``);
+    * ``ipro_worst``: the worst case over IPRO's scenarios (nominal + sampled) of the robust
+      terms plus the non-robust terms of the nominal scenario, the plan's own timing.
+
+    The study's expectations: IPO has the lowest ``nominal``, 4DRO the lowest ``worst_phase``,
+    IPRO the lowest ``ipro_worst``.
+    """
+    stack = PhaseStack(data.dose_influence) if stack is None else stack
+    objset = ObjectiveSet.from_spot_data(cfg, data) if objset is None else objset
+    rr = RobustRows(stack, objset) if robust_rows is None else robust_rows
+    nom_t, ipro_t = nominal_timing(data, cfg), ipro_timing(data, cfg)
+    fd = fourdro_problem(stack, objset, data.reference_phase, robust_rows=rr)
+    out = {}
+    for method, x in plans.items():
+        x = np.asarray(x, dtype=np.float64)
+        nominal = FixedTiming(stack, objset, nom_t.phases(x)[0]).terms(x)
+        j, wterms = fd.worst_terms(x)
+        ip = ipro_problem(stack, objset, ipro_t.phases(x), cfg.robust.power_mean_exponent, rr)
+        out[method] = {"nominal": float(nominal.sum()), "nominal_terms": nominal,
+                       "worst_phase": fd.worst_case(x), "worst_phase_terms": wterms,
+                       "worst_phase_index": j, "ipro_worst": ip.worst_case(x),
+                       "ipro_power_mean": ip.value(x)}
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# running and storing
+# --------------------------------------------------------------------------------------------
+
+
+def _bar(progress: bool, total: int, desc: str):
+    if not progress:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=total, desc=desc, unit="it", leave=False)
+
+
+def _base_attrs(method: str, cfg: ExperimentConfig, budget: Budget, wall_s: float,
+                iterations: int, solver: str, objective: float) -> dict:
+    attrs = provenance(method=method, config_hash=config_hash(cfg), wall_s=float(wall_s),
+                       iterations=int(iterations), solver=solver, objective=float(objective),
+                       min_spot_weight_mu=float(cfg.min_spot_weight_mu),
+                       seed_ipro=int(cfg.seeds.ipro), seed_evaluation=int(cfg.seeds.evaluation))
+    attrs.update(budget.as_attrs())
+    return attrs
+
+
+def _stored_fourdro(path: Path, cfg: ExperimentConfig, budget: Budget, n_spots: int):
+    try:
+        plan = read_plan(path, "4dro", n_spots)
+    except StoreError:
+        return None
+    a = plan.attrs
+    if a.get("config_hash") != config_hash(cfg) or a.get("budget") != budget.kind:
+        return None
+    if np.any(plan.weights < cfg.min_spot_weight_mu):
+        return None
+    return plan
+
+
+def optimize_file(path: str | Path, methods: str | Iterable[str] = "all",
+                  budget: str = "default", experiment_cfg: ExperimentConfig | None = None,
+                  progress: bool = True, reuse_fourdro: bool = True) -> dict:
+    """Optimize the plans ``methods`` of spot-data file ``path`` and store them in it.
+
+    Parameters
+    ----------
+    path : HDF5 spot-data file (``ipao generate`` or another planning system)
+    methods : ``"all"`` or names among 4dro, ipo, ipro (a list or comma-separated)
+    budget : ``"study"``, ``"converge"`` or ``"default"`` (= ``budgets.default`` of the config)
+    experiment_cfg : ExperimentConfig (default ``data/experiment.toml``)
+    progress : show tqdm progress bars
+    reuse_fourdro : when IPO/IPRO run without 4DRO, reuse a stored 4DRO plan made with the same
+        configuration hash and budget (else 4DRO is run and stored too)
+
+    Returns
+    -------
+    dict with ``methods`` (per method: objective, wall_s, iterations, solver, reused),
+    ``comparison`` (:func:`plan_objectives`), ``term_names``, ``budget``, ``config_hash``.
+    """
+    from ipao.config import load_experiment_config
+    cfg = load_experiment_config() if experiment_cfg is None else experiment_cfg
+    wanted = parse_methods(methods)
+    bud = Budget.from_config(budget, cfg)
+    path = Path(path)
+    data = read_spot_data(path)
+    stack = PhaseStack(data.dose_influence)
+    objset = ObjectiveSet.from_spot_data(cfg, data)
+    rr = RobustRows(stack, objset)
+    lower = cfg.min_spot_weight_mu
+    summary: dict = {"methods": {}, "budget": bud.kind, "config_hash": config_hash(cfg),
+                     "term_names": objset.names}
+    plans: dict[str, np.ndarray] = {}
+
+    need_fourdro = "4dro" in wanted or any(m in wanted for m in ("ipo", "ipro"))
+    x_fd = None
+    if need_fourdro:
+        stored = (_stored_fourdro(path, cfg, bud, data.n_spots)
+                  if reuse_fourdro and "4dro" not in wanted else None)
+        if stored is not None:
+            x_fd = stored.weights
+            summary["methods"]["4dro"] = {"objective": float(stored.attrs.get("objective", np.nan)),
+                                          "wall_s": 0.0, "iterations": 0, "reused": True,
+                                          "solver": str(stored.attrs.get("solver", ""))}
+        else:
+            total = bud.fourdro_iterations if not bud.converge else None
+            bar = _bar(progress, total, f"{data.name} 4DRO")
+            res: FourDROResult = fourdro(stack, objset, data.reference_phase, lower,
+                                         uniform_start(stack, data, cfg), bud,
+                                         on_iter=(lambda x, f: bar.update(1)) if bar else None,
+                                         robust_rows=rr)
+            if bar:
+                bar.close()
+            x_fd = check_weights(res.x, cfg, "4dro")
+            solver = "L-BFGS-B (scipy) on log-sum-exp smoothed minimax, temperature continuation"
+            attrs = _base_attrs("4dro", cfg, bud, res.wall_s, res.iterations, solver,
+                                res.objective)
+            attrs["formulation"] = ("min max_s R(P^s x) + N(P^ref x), max -> log-sum-exp with "
+                                    "mu = eps * max_s R_s, eps continuation")
+            attrs["start"] = "uniform weight, mean CTV dose of the reference phase = prescription"
+            attrs["reference_phase"] = int(data.reference_phase)
+            attrs["final_certificate"] = float(res.stage_certificate[-1]) \
+                if res.stage_certificate.size else float("nan")
+            write_plan(path, Plan("4dro", x_fd, attrs, {
+                "objective_history": res.history, "smooth_history": res.smooth_history,
+                "robust_per_phase": res.robust_per_phase, "stage_eps": res.stage_eps,
+                "stage_iterations": res.stage_iterations,
+                "stage_certificate": res.stage_certificate}))
+            summary["methods"]["4dro"] = {"objective": res.objective, "wall_s": res.wall_s,
+                                          "iterations": res.iterations, "reused": False,
+                                          "solver": solver}
+        plans["4dro"] = x_fd
+
+    for method in ("ipo", "ipro"):
+        if method not in wanted:
+            continue
+        total = None if bud.converge else bud.updates * bud.iterations_per_update
+        bar = _bar(progress, total, f"{data.name} {method.upper()}")
+        cb = (lambda x, f, bar=bar: bar.update(1)) if bar else None
+        t0 = time.perf_counter()
+        if method == "ipo":
+            res = ipo(data, cfg, stack, objset, x_fd, bud, on_iter=cb)
+            extra = {}
+        else:
+            res, worst = ipro(data, cfg, stack, objset, x_fd, bud, on_iter=cb, robust_rows=rr)
+            extra = {"worst_case_objective": float(worst),
+                     "n_scenarios": 1 + cfg.robust.ipro_sampled_scenarios,
+                     "power_mean_exponent": float(cfg.robust.power_mean_exponent)}
+        if bar:
+            bar.close()
+        x = check_weights(res.x, cfg, method)
+        solver = "L-BFGS-B (scipy), time-structure updates"
+        attrs = _base_attrs(method, cfg, bud, time.perf_counter() - t0, res.iterations, solver,
+                            res.objective)
+        attrs.update(extra)
+        attrs["updates"] = int(res.updates)
+        attrs["warm_start"] = "4dro"
+        write_plan(path, Plan(method, x, attrs, {
+            "objective_history": res.history, "update_start": res.update_start,
+            "update_objective": res.update_objective, "phase_changes": res.phase_changes}))
+        summary["methods"][method] = {"objective": res.objective, "wall_s": res.wall_s,
+                                      "iterations": res.iterations, "reused": False,
+                                      "solver": solver, **extra}
+        plans[method] = x
+
+    shown = {m: plans[m] for m in METHODS if m in plans and (m in wanted or m == "4dro")}
+    summary["comparison"] = plan_objectives(data, cfg, shown, stack, objset, rr)
+    return summary

@@ -1,0 +1,296 @@
+"""Bound-constrained solvers: L-BFGS-B with a relative stopping test, projected Newton.
+
+Both minimise a convex, piecewise-quadratic, C^1 function of the weights subject to x >= l.
+
+* :func:`lbfgsb` wraps scipy's L-BFGS-B. scipy's ``ftol`` test divides by ``max(|f|, 1)``, an
+  *absolute* test for objectives below 1 (ours are), and its ``gtol`` is absolute too: both are
+  switched off and replaced by our own relative test on the objective decrease,
+  ``f_{k-w} - f_k <= rtol * |f_k|`` over a window of w = 10 iterations (L-BFGS-B's progress on
+  these ill-conditioned problems is uneven: a one-iteration test stopped 1-6% short on the
+  synthetic test problem), or an iteration budget.
+* :func:`projected_newton` is for small dense problems (an IPAO energy layer): at x the
+  generalised Hessian H gives a quadratic model that is exact on the current piece; the box QP
+  ``min_y q(y), y >= l`` is solved exactly by :func:`box_qp` on the dense H, then the step
+  ``y - x`` is taken in full when it decreases f enough, else with an exact line search on the
+  (convex piecewise quadratic) segment. Spots land exactly on the bound (a projected plain Newton
+  step would not, and stalls).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+from scipy.optimize import minimize
+from threadpoolctl import threadpool_limits
+
+
+@dataclass
+class SolveResult:
+    x: np.ndarray
+    fun: float
+    iterations: int
+    evaluations: int
+    wall_s: float
+    history: list[float] = field(default_factory=list)
+    message: str = ""
+
+
+def lbfgsb(fun_grad: Callable[[np.ndarray], tuple[float, np.ndarray]], x0: np.ndarray,
+           lower: float | np.ndarray, max_iter: int, rtol: float | None = None,
+           memory: int = 10, window: int = 10, on_iter: Callable[[np.ndarray, float], None] | None = None
+           ) -> SolveResult:
+    """L-BFGS-B with our own relative stopping test.
+
+    Parameters
+    ----------
+    fun_grad : x -> (f, grad)
+    x0 : (n,) start (clipped to the bound)
+    lower : bound l (scalar or (n,))
+    max_iter : iteration budget (the study's budgets count these iterations)
+    rtol : stop when the objective decreased by at most ``rtol * |f|`` over the last ``window``
+        iterations; ``None`` runs the whole budget (unless the line search cannot progress).
+    on_iter : called with (x, f) after every iteration.
+    """
+    t0 = time.perf_counter()
+    lower_arr = np.broadcast_to(np.asarray(lower, dtype=np.float64), np.shape(x0))
+    x0 = np.maximum(np.asarray(x0, dtype=np.float64), lower_arr)
+    history: list[float] = []
+    state = {"evals": 0, "best": (np.inf, x0)}
+
+    def fg(x):
+        state["evals"] += 1
+        f, g = fun_grad(x)
+        if f < state["best"][0]:
+            state["best"] = (f, x.copy())
+        return f, g
+
+    f0, _ = fg(x0)
+    history.append(f0)
+
+    def callback(intermediate_result):
+        f = float(intermediate_result.fun)
+        history.append(f)
+        if on_iter is not None:
+            on_iter(intermediate_result.x, f)
+        if rtol is not None and len(history) > window:
+            if history[-1 - window] - f <= rtol * abs(f):
+                raise StopIteration
+
+    bounds = [(float(b), None) for b in lower_arr]
+    with threadpool_limits(1):
+        res = minimize(fg, x0, jac=True, method="L-BFGS-B", bounds=bounds, callback=callback,
+                       options={"maxiter": int(max_iter), "maxfun": 50 * int(max_iter) + 100,
+                                "ftol": 0.0, "gtol": 0.0, "maxcor": memory})
+    fbest, xbest = state["best"]
+    x = np.maximum(np.asarray(res.x, dtype=np.float64), lower_arr)
+    f = float(res.fun)
+    if fbest < f:  # never return worse than the best point evaluated
+        x, f = np.maximum(xbest, lower_arr), fbest
+    return SolveResult(x, f, len(history) - 1, state["evals"], time.perf_counter() - t0,
+                       history, str(res.message))
+
+
+# --------------------------------------------------------------------------------------------
+# dense box QP and projected Newton
+# --------------------------------------------------------------------------------------------
+
+
+def _chol_solve(H: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """Solve ``(H + delta I) d = g`` for PSD H, with the smallest delta that factorises."""
+    n = H.shape[0]
+    if n == 0:
+        return np.zeros(0)
+    scale = max(float(np.max(np.diag(H))), 1e-300)
+    delta = 0.0
+    for _ in range(12):
+        try:
+            c = sla.cho_factor(H + delta * np.eye(n), lower=False, check_finite=False)
+            return sla.cho_solve(c, g, check_finite=False)
+        except np.linalg.LinAlgError:
+            delta = scale * (1e-12 if delta == 0.0 else 100.0 * delta / scale)
+    return g / np.maximum(np.diag(H), scale * 1e-8)
+
+
+def _pdas(H: np.ndarray, c: np.ndarray, lower: np.ndarray, active: np.ndarray,
+          max_iter: int = 8) -> np.ndarray | None:
+    """Primal-dual active-set method (Hintermueller, Ito & Kunisch 2002) for the box QP.
+
+    Each iteration solves the free block exactly and moves every variable whose multiplier or
+    bound is violated; when the active set repeats the point satisfies the KKT conditions.
+    Usually 2-4 iterations from a warm start, but it can cycle when H is not an M-matrix:
+    returns None if it has not settled in ``max_iter`` iterations.
+    """
+    scale = max(float(np.max(np.abs(c), initial=0.0)), 1e-300)
+    tol = 1e-14 * scale
+    A = active.copy()
+    for _ in range(max_iter):
+        free = ~A
+        y = lower.copy()
+        if free.any():
+            rhs = -c[free] - H[np.ix_(free, A)] @ lower[A]
+            y[free] = _chol_solve(H[np.ix_(free, free)], rhs)
+        lam = H @ y + c
+        new = np.where(A, lam > -tol, y < lower)
+        if np.array_equal(new, A):
+            return np.maximum(y, lower)
+        A = new
+    return None
+
+
+def _primal_active_set(H: np.ndarray, c: np.ndarray, lower: np.ndarray, y0: np.ndarray,
+           active: np.ndarray | None = None, max_iter: int | None = None) -> np.ndarray:
+    """Minimise ``1/2 y^T H y + c^T y`` subject to ``y >= lower`` exactly (H dense, pos. def.).
+
+    A primal active-set method from the feasible point ``y0`` with the working set ``active``
+    (default: the variables of ``y0`` at the bound with a positive gradient). Each iteration
+    takes the Newton step of the free block; if it leaves the box it stops at the first bound(s)
+    met and fixes them; if it stays inside, the variables whose multipliers (gradients) are
+    negative are released — all at once, or only the most negative one right after a release
+    that produced a zero step (which rules out cycling). The model decreases at every non-zero
+    step and the working set never repeats, so it ends in finitely many iterations with the
+    exact solution (up to rounding in the Cholesky solves).
+    """
+    n = c.size
+    y = np.maximum(np.asarray(y0, dtype=np.float64), lower)
+    g = H @ y + c
+    W = (y <= lower) & (g > 0.0) if active is None else (active & (y <= lower))
+    scale = max(float(np.max(np.abs(c), initial=0.0)), float(np.max(np.abs(H @ y), initial=0.0)),
+                1e-300)
+    tol = 1e-14 * scale
+    single = False
+    max_iter = 10 * n + 20 if max_iter is None else max_iter
+    for _ in range(max_iter):
+        free = ~W
+        p = np.zeros(n)
+        if free.any():
+            p[free] = -_chol_solve(H[np.ix_(free, free)], g[free])
+        dec = p < 0.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(dec & free, (lower - y) / np.where(dec, p, -1.0), np.inf)
+        alpha = float(np.min(ratio, initial=np.inf))
+        if alpha < 1.0:  # blocked: move to the bound(s) and fix them
+            y = y + alpha * p
+            hit = free & (ratio <= alpha * (1.0 + 1e-12) + 1e-300)
+            y[hit] = lower[hit]
+            W = W | hit
+            g = H @ y + c
+            if alpha == 0.0 and not single:
+                single = True  # a multiple release stepped nowhere: release one at a time
+            continue
+        y = np.maximum(y + p, lower)
+        g = H @ y + c
+        neg = W & (g < -tol)
+        if not neg.any():
+            break
+        if single:
+            i = int(np.argmin(np.where(neg, g, np.inf)))
+            W[i] = False
+            single = False
+        else:
+            W = W & ~neg
+    return y
+
+
+def box_qp(H: np.ndarray, c: np.ndarray, lower: np.ndarray, y0: np.ndarray,
+           active: np.ndarray | None = None) -> np.ndarray:
+    """Minimise ``1/2 y^T H y + c^T y`` subject to ``y >= lower`` exactly (H dense, pos. def.).
+
+    The primal-dual active-set method from the guess ``active`` first (fast when it settles),
+    else the primal active-set method from the feasible ``y0`` (finite, never cycles).
+    """
+    lower = np.asarray(lower, dtype=np.float64)
+    y0 = np.maximum(np.asarray(y0, dtype=np.float64), lower)
+    guess = (y0 <= lower) & ((H @ y0 + c) > 0.0) if active is None else active
+    y = _pdas(H, c, lower, guess)
+    if y is not None:
+        return y
+    return _primal_active_set(H, c, lower, y0, guess)
+
+
+def projected_newton(problem, x0: np.ndarray, lower: float | np.ndarray,
+                     max_iter: int | None = None, rtol: float = 1e-10,
+                     on_iter: Callable[[np.ndarray, float], None] | None = None) -> SolveResult:
+    """Exact Newton / active-set method for a small dense problem (see module docstring).
+
+    ``problem`` needs ``dose(x)``, ``A`` (rows x m, sparse), ``local`` (its ObjectiveSet on the
+    rows), ``hessian(x, d)`` and ``line(d, u, alpha)`` (:class:`ipao.optimize.problem.LayerProblem`).
+    Stops when an iteration decreases f by at most ``rtol * |f|`` (on a piecewise quadratic,
+    once the active pattern settles the next step is exact and the one after it is zero),
+    or after ``max_iter`` iterations (default 100).
+    """
+    t0 = time.perf_counter()
+    max_iter = 100 if max_iter is None else int(max_iter)
+    lower_arr = np.broadcast_to(np.asarray(lower, dtype=np.float64), np.shape(x0)).copy()
+    x = np.maximum(np.asarray(x0, dtype=np.float64), lower_arr)
+    history: list[float] = []
+    evals = 0
+    it = 0
+    with threadpool_limits(1):
+        d = problem.dose(x)
+        f, _, gd = problem.local.evaluate(d)
+        evals += 1
+        history.append(f)
+        for it in range(1, max_iter + 1):  # noqa: B007
+            g = problem.AT @ gd
+            H = problem.hessian(x, d)
+            # proximal regularisation keeps flat directions (spots touching no active voxel)
+            # where they are and makes the QP strictly convex; it vanishes at a fixed point
+            H[np.diag_indices_from(H)] += 1e-9 * max(float(np.max(np.diag(H), initial=0.0)),
+                                                     1e-300)
+            active = (x <= lower_arr) & (g > 0.0)
+            y = box_qp(H, g - H @ x, lower_arr, x, active)
+            dx = y - x
+            if not np.any(dx):
+                break
+            u = problem.A @ dx
+            fy, _, gdy = problem.local.evaluate(d + u)
+            evals += 1
+            slope = float(g @ dx)
+            if slope >= 0.0:  # no descent direction left: x is optimal to rounding
+                break
+            if fy <= f + 1e-4 * slope:
+                xn, dn, fn, gdn = y, d + u, fy, gdy
+            else:
+                alpha = _line_min(problem, d, u, slope)
+                evals += 1
+                xn = np.maximum(x + alpha * dx, lower_arr)
+                dn = problem.dose(xn)
+                fn, _, gdn = problem.local.evaluate(dn)
+            if fn > f:
+                break
+            decrease = f - fn
+            x, d, f, gd = xn, dn, fn, gdn
+            history.append(f)
+            if on_iter is not None:
+                on_iter(x, f)
+            if decrease <= rtol * abs(f):
+                break
+    return SolveResult(x, f, len(history) - 1, evals, time.perf_counter() - t0, history)
+
+
+def _line_min(problem, d: np.ndarray, u: np.ndarray, slope0: float) -> float:
+    """Exact minimiser on [0, 1] of the convex piecewise quadratic ``alpha -> F(d + alpha u)``:
+    safeguarded Newton on the (piecewise linear, increasing) derivative."""
+    lo, hi = 0.0, 1.0
+    _, s1, _ = problem.line(d, u, 1.0)
+    if s1 <= 0.0:
+        return 1.0
+    _, s0, c0 = problem.line(d, u, 0.0)
+    alpha = -s0 / c0 if c0 > 0.0 and 0.0 < -s0 / c0 < 1.0 else 0.5
+    for _ in range(60):
+        _, s, c = problem.line(d, u, alpha)
+        if abs(s) <= 1e-14 * abs(slope0):
+            return alpha
+        if s > 0.0:
+            hi = alpha
+        else:
+            lo = alpha
+        if hi - lo < 1e-12:
+            break
+        nxt = alpha - s / c if c > 0.0 else 0.5 * (lo + hi)
+        alpha = nxt if lo < nxt < hi else 0.5 * (lo + hi)
+    return lo if lo > 0.0 else alpha
