@@ -38,8 +38,10 @@ def machine() -> dict:
             "numpy": np.__version__, "platform": platform.platform()}
 
 
-def peak_memory_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+def peak_memory_mb(children: bool = False) -> float:
+    """Peak resident memory of this process (or of its largest finished child), MB."""
+    who = resource.RUSAGE_CHILDREN if children else resource.RUSAGE_SELF
+    return resource.getrusage(who).ru_maxrss / 1024.0
 
 
 def _stats_ms(t: np.ndarray) -> dict:

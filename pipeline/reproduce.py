@@ -60,7 +60,8 @@ def available(module: str) -> bool:
     return importlib.util.find_spec(f"ipao.cli.{module}") is not None
 
 
-def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, results: Path) -> list[Stage]:
+def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, results: Path,
+                ablation_scenarios: int = 100) -> list[Stage]:
     exp = ROOT / "data" / "experiment.toml"
     stages: list[Stage] = []
     scen = ["--scenarios", "20"] if quick else []
@@ -77,6 +78,10 @@ def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, resu
                             [h5, exp], [h5]))
         for pred in ("study", "oracle", "adaptive-period"):
             methods = "4dro,ipo,ipro,ipao" if pred == "study" else "ipao"
+            if pred != "study" and not quick:
+                scen = ["--scenarios", str(ablation_scenarios)]
+            elif not quick:
+                scen = []
             stages.append(Stage(f"evaluate {ph} ({pred})", "evaluate",
                                 ["evaluate", str(h5), "--methods", methods, "--predictor", pred,
                                  "--workers", str(workers), "--out", str(results / ph), "--force",
@@ -92,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--phantoms", nargs="+", default=["P101", "P111", "P114"])
     ap.add_argument("--quick", action="store_true", help="tiny phantom, few scenarios")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--ablation-scenarios", type=int, default=100,
+                    help="scenarios of the oracle and adaptive-period IPAO ablations (the study "
+                         "predictor always uses the configured 500)")
     ap.add_argument("--force", action="store_true", help="re-run every stage")
     ap.add_argument("--data", type=Path, default=ROOT / "data", help="where spot-data files go")
     ap.add_argument("--results", type=Path, default=None,
@@ -100,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     phantoms = ["tiny"] if args.quick else args.phantoms
     results = args.results or (ROOT / ("results/quick" if args.quick else "results"))
     stamps = results / ".stamps"
-    stages = plan_stages(phantoms, args.quick, args.workers, args.data.resolve(), results.resolve())
+    stages = plan_stages(phantoms, args.quick, args.workers, args.data.resolve(), results.resolve(),
+                         args.ablation_scenarios)
     stamps.mkdir(parents=True, exist_ok=True)
     source = source_fingerprint()
     timings: list[tuple[str, str, float]] = []
@@ -134,7 +143,17 @@ def main(argv: list[str] | None = None) -> int:
     for name, status, dt in timings:
         print(f"  {name:<34s} {status:<42s} {dt:8.1f} s")
     print(f"  {'total':<34s} {'':<42s} {total:8.1f} s")
-    print(f"\ntables and figures: {results}/ (figures in {results}/figures/)")
+    from ipao.bench import machine, peak_memory_mb
+    from ipao.store import git_commit
+    from ipao.table_io import atomic_output
+    info = {"command": "python -m ipao.reproduce " + " ".join(argv if argv is not None else sys.argv[1:]),
+            "git_commit": git_commit(), "machine": machine(),
+            "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "stages": [{"stage": n, "status": st, "seconds": round(dt, 1)} for n, st, dt in timings],
+            "total_seconds": round(total, 1), "peak_memory_mb_children": peak_memory_mb(children=True)}
+    with atomic_output(results / "run_info.json") as fh:
+        fh.write(json.dumps(info, indent=1))
+    print(f"\ntables and figures: {results}/ (figures in {results}/figures/); run record {results}/run_info.json")
     if missing:
         print("\nnot yet available in this version of ipao (see the open issues): "
               + ", ".join(sorted({m.split()[0] for m in missing})))

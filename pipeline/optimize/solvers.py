@@ -27,6 +27,20 @@ import scipy.linalg as sla
 from scipy.optimize import minimize
 from threadpoolctl import threadpool_limits
 
+_BLAS_PINNED = False
+
+
+def pin_blas_threads() -> None:
+    """Limit BLAS to one thread for the rest of the process (once: the call costs ~2 ms).
+
+    The solvers make many small dense linear-algebra calls; two BLAS threads made a layer's
+    solve several times slower here. ipao parallelises over processes instead.
+    """
+    global _BLAS_PINNED
+    if not _BLAS_PINNED:
+        threadpool_limits(1)
+        _BLAS_PINNED = True
+
 
 @dataclass
 class SolveResult:
@@ -81,10 +95,10 @@ def lbfgsb(fun_grad: Callable[[np.ndarray], tuple[float, np.ndarray]], x0: np.nd
                 raise StopIteration
 
     bounds = [(float(b), None) for b in lower_arr]
-    with threadpool_limits(1):
-        res = minimize(fg, x0, jac=True, method="L-BFGS-B", bounds=bounds, callback=callback,
-                       options={"maxiter": int(max_iter), "maxfun": 50 * int(max_iter) + 100,
-                                "ftol": 0.0, "gtol": 0.0, "maxcor": memory})
+    pin_blas_threads()
+    res = minimize(fg, x0, jac=True, method="L-BFGS-B", bounds=bounds, callback=callback,
+                   options={"maxiter": int(max_iter), "maxfun": 50 * int(max_iter) + 100,
+                            "ftol": 0.0, "gtol": 0.0, "maxcor": memory})
     fbest, xbest = state["best"]
     x = np.maximum(np.asarray(res.x, dtype=np.float64), lower_arr)
     f = float(res.fun)
@@ -229,46 +243,46 @@ def projected_newton(problem, x0: np.ndarray, lower: float | np.ndarray,
     history: list[float] = []
     evals = 0
     it = 0
-    with threadpool_limits(1):
-        d = problem.dose(x)
-        f, _, gd = problem.local.evaluate(d)
+    pin_blas_threads()
+    d = problem.dose(x)
+    f, _, gd = problem.local.evaluate(d)
+    evals += 1
+    history.append(f)
+    for it in range(1, max_iter + 1):  # noqa: B007
+        g = problem.AT @ gd
+        H = problem.hessian(x, d)
+        # proximal regularisation keeps flat directions (spots touching no active voxel)
+        # where they are and makes the QP strictly convex; it vanishes at a fixed point
+        H[np.diag_indices_from(H)] += 1e-9 * max(float(np.max(np.diag(H), initial=0.0)),
+                                                 1e-300)
+        active = (x <= lower_arr) & (g > 0.0)
+        y = box_qp(H, g - H @ x, lower_arr, x, active)
+        dx = y - x
+        if not np.any(dx):
+            break
+        u = problem.A @ dx
+        fy, _, gdy = problem.local.evaluate(d + u)
         evals += 1
-        history.append(f)
-        for it in range(1, max_iter + 1):  # noqa: B007
-            g = problem.AT @ gd
-            H = problem.hessian(x, d)
-            # proximal regularisation keeps flat directions (spots touching no active voxel)
-            # where they are and makes the QP strictly convex; it vanishes at a fixed point
-            H[np.diag_indices_from(H)] += 1e-9 * max(float(np.max(np.diag(H), initial=0.0)),
-                                                     1e-300)
-            active = (x <= lower_arr) & (g > 0.0)
-            y = box_qp(H, g - H @ x, lower_arr, x, active)
-            dx = y - x
-            if not np.any(dx):
-                break
-            u = problem.A @ dx
-            fy, _, gdy = problem.local.evaluate(d + u)
+        slope = float(g @ dx)
+        if slope >= 0.0:  # no descent direction left: x is optimal to rounding
+            break
+        if fy <= f + 1e-4 * slope:
+            xn, dn, fn, gdn = y, d + u, fy, gdy
+        else:
+            alpha = _line_min(problem, d, u, slope)
             evals += 1
-            slope = float(g @ dx)
-            if slope >= 0.0:  # no descent direction left: x is optimal to rounding
-                break
-            if fy <= f + 1e-4 * slope:
-                xn, dn, fn, gdn = y, d + u, fy, gdy
-            else:
-                alpha = _line_min(problem, d, u, slope)
-                evals += 1
-                xn = np.maximum(x + alpha * dx, lower_arr)
-                dn = problem.dose(xn)
-                fn, _, gdn = problem.local.evaluate(dn)
-            if fn > f:
-                break
-            decrease = f - fn
-            x, d, f, gd = xn, dn, fn, gdn
-            history.append(f)
-            if on_iter is not None:
-                on_iter(x, f)
-            if decrease <= rtol * abs(f):
-                break
+            xn = np.maximum(x + alpha * dx, lower_arr)
+            dn = problem.dose(xn)
+            fn, _, gdn = problem.local.evaluate(dn)
+        if fn > f:
+            break
+        decrease = f - fn
+        x, d, f, gd = xn, dn, fn, gdn
+        history.append(f)
+        if on_iter is not None:
+            on_iter(x, f)
+        if decrease <= rtol * abs(f):
+            break
     return SolveResult(x, f, len(history) - 1, evals, time.perf_counter() - t0, history)
 
 
