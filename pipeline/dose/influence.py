@@ -62,7 +62,7 @@ def _value(dy, dz, wepl, step, idd, sig2, nlen):
 
 
 @nb.njit(cache=True, parallel=True)
-def _kernel_max_count(
+def _spot_pass(
     pu,
     pw,
     wepl,
@@ -86,8 +86,15 @@ def _kernel_max_count(
     mode,
     spot_max,
     counts,
+    indptr,
+    indices,
+    data,
 ):
-    """mode 0: fill spot_max; mode 1: fill counts of entries >= rel_cutoff * spot_max."""
+    """One pass over every spot's lateral neighbourhood (the three passes share the search).
+
+    mode 0: fill ``spot_max``; mode 1: fill ``counts`` of entries >= rel_cutoff * spot_max;
+    mode 2: write those entries into ``indices``/``data`` at ``indptr``, each column sorted.
+    """
     nspot = sy.shape[0]
     for k in nb.prange(nspot):
         e = se[k]
@@ -100,6 +107,9 @@ def _kernel_max_count(
         thr = rel_cutoff * spot_max[k]
         vmax = 0.0
         cnt = 0
+        a = indptr[k]
+        b = indptr[k + 1]
+        pos = a
         for iu in range(iu0, iu1 + 1):
             for iw in range(iw0, iw1 + 1):
                 c = iu * ncw + iw
@@ -114,69 +124,17 @@ def _kernel_max_count(
                         if v > vmax:
                             vmax = v
                     elif v > 0.0 and v >= thr:
-                        cnt += 1
+                        if mode == 1:
+                            cnt += 1
+                        elif pos < b:
+                            indices[pos] = p
+                            data[pos] = v
+                            pos += 1
         if mode == 0:
             spot_max[k] = vmax
-        else:
+        elif mode == 1:
             counts[k] = cnt
-
-
-@nb.njit(cache=True, parallel=True)
-def _kernel_fill(
-    pu,
-    pw,
-    wepl,
-    order,
-    cell_start,
-    ncu,
-    ncw,
-    u0,
-    w0,
-    cell,
-    sy,
-    sz,
-    se,
-    radius,
-    step,
-    idd,
-    sig2,
-    nlen,
-    nmu,
-    rel_cutoff,
-    spot_max,
-    indptr,
-    indices,
-    data,
-):
-    nspot = sy.shape[0]
-    for k in nb.prange(nspot):
-        e = se[k]
-        rad = radius[e]
-        rad2 = rad * rad
-        iu0 = max(int(math.floor((sy[k] - rad - u0) / cell)), 0)
-        iu1 = min(int(math.floor((sy[k] + rad - u0) / cell)), ncu - 1)
-        iw0 = max(int(math.floor((sz[k] - rad - w0) / cell)), 0)
-        iw1 = min(int(math.floor((sz[k] + rad - w0) / cell)), ncw - 1)
-        thr = rel_cutoff * spot_max[k]
-        a = indptr[k]
-        b = indptr[k + 1]
-        pos = a
-        for iu in range(iu0, iu1 + 1):
-            for iw in range(iw0, iw1 + 1):
-                c = iu * ncw + iw
-                for m in range(cell_start[c], cell_start[c + 1]):
-                    p = order[m]
-                    dy = pu[p] - sy[k]
-                    dz = pw[p] - sz[k]
-                    if dy * dy + dz * dz > rad2:
-                        continue
-                    v = nmu[e] * _value(dy, dz, wepl[p], step, idd[e], sig2[e], nlen[e])
-                    if v > 0.0 and v >= thr and pos < b:
-                        indices[pos] = p
-                        data[pos] = v
-                        pos += 1
-        # sort this column by row index
-        if b - a > 1:
+        elif b - a > 1:  # sort this column by row index
             perm = np.argsort(indices[a:b])
             rows = indices[a:b][perm].copy()
             vals = data[a:b][perm].copy()
@@ -320,15 +278,16 @@ def field_dose_influence(
     )
     spot_max = np.zeros(n_spots)
     counts = np.zeros(n_spots, dtype=np.int64)
-    _kernel_max_count(*args, 0, spot_max, counts)
-    _kernel_max_count(*args, 1, spot_max, counts)
     indptr = np.zeros(n_spots + 1, dtype=np.int64)
+    no_rows, no_data = np.empty(0, dtype=np.int64), np.empty(0)
+    _spot_pass(*args, 0, spot_max, counts, indptr, no_rows, no_data)
+    _spot_pass(*args, 1, spot_max, counts, indptr, no_rows, no_data)
     np.cumsum(counts, out=indptr[1:])
     nnz = int(indptr[-1])
     idx_dtype = np.int32 if max(nnz, n_pts) < 2**31 - 1 else np.int64
     indices = np.empty(nnz, dtype=np.int64)
     data = np.empty(nnz, dtype=np.float64)
-    _kernel_fill(*args, spot_max, indptr, indices, data)
+    _spot_pass(*args, 2, spot_max, counts, indptr, indices, data)
     mat = sp.csc_array(
         (data.astype(np.float32), indices.astype(idx_dtype), indptr.astype(idx_dtype)),
         shape=(n_pts, n_spots),
