@@ -264,7 +264,7 @@ def merge(out_dir: Path, parts: Path, chunks, chunk_path, spec: RunSpec, manifes
     header = (f"ipao evaluate phantom={manifest['phantom']} predictor={pred} "
               f"seed={manifest['seed']} config_hash={manifest['config_hash']} "
               f"plans={json.dumps(manifest['plans'], sort_keys=True)} "
-              f"ipao={provenance()['ipao_version']}")
+              f"ipao={provenance()['ipao_version']} git={provenance()['git_commit']}")
     cols = ["scenario", "method", *metric_columns(), "delivery_time_s", "objective"]
     frame = pd.DataFrame({c: cat(f"row_{c}") for c in cols})
     frame.insert(0, "phantom", manifest["phantom"])

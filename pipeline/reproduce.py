@@ -74,7 +74,8 @@ def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, resu
                              "--quiet"],
                             [cfg, ROOT / "data" / "beam_model.toml"], [h5]))
         stages.append(Stage(f"optimize {ph}", "optimize",
-                            ["optimize", str(h5), "--method", "all", *budget, "--config", str(exp)],
+                            ["optimize", str(h5), "--method", "all", *budget, "--config", str(exp),
+                             "--no-progress"],
                             [h5, exp], [h5]))
         for pred in ("study", "oracle", "adaptive-period"):
             methods = "4dro,ipo,ipro,ipao" if pred == "study" else "ipao"

@@ -27,3 +27,35 @@ def test_reproduce_quick(tmp_path):
     assert r2.returncode == 0, r2.stderr[-2000:]
     assert r2.stdout.count("up to date, skipped") == 6
     assert (res / "metrics.csv").read_bytes() == before
+
+
+def test_reproduce_killed_mid_stage_resumes_to_the_same_files(tmp_path):
+    """SIGKILL during the evaluate stage, then the same command: same tables as an
+    uninterrupted run (stage-level resume; evaluate resumes its checkpointed chunks)."""
+    import os
+    import signal
+    import time
+
+    def cmd(root):
+        return [sys.executable, "-m", "ipao.reproduce", "--quick", "--workers", "1",
+                "--data", str(root / "data"), "--results", str(root / "results")]
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    for root in (a, b):
+        (root / "data").mkdir(parents=True)
+    r = subprocess.run(cmd(a), capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    proc = subprocess.Popen(cmd(b), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    parts = b / "results" / "tiny" / "parts-study"
+    deadline = time.time() + 300
+    while time.time() < deadline and len(list(parts.glob("chunk_*.npz"))) < 1:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)  # the driver and its ipao sub-process
+    proc.wait()
+    assert not (b / "results" / "metrics.csv").exists()
+    r = subprocess.run(cmd(b), capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "generate tiny: up to date, skipped" in r.stdout
+    for f in ("metrics.csv", "summary.csv", "tiny/scenarios_study.csv", "tiny/layers_study.csv"):
+        assert (a / "results" / f).read_bytes() == (b / "results" / f).read_bytes(), f

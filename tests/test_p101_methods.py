@@ -1,0 +1,30 @@
+"""Each method wins at its own game on P101 (the real phantom, study budget).
+
+Generates P101 and optimizes all three plans (about 3 minutes on 2 cores): the slowest test of
+the suite, and the one that says the optimizers do what their names promise on real spot data.
+"""
+
+import numpy as np
+import pytest
+
+from ipao.config import load_experiment_config
+from ipao.generate import generate_phantom
+from ipao.optimize.run import optimize_file, plan_objectives
+from ipao.store import read_plan, read_spot_data
+
+
+@pytest.mark.slow
+def test_each_method_wins_at_its_own_game_on_p101(tmp_path):
+    cfg = load_experiment_config()
+    path, report = generate_phantom("P101", tmp_path, progress=False)
+    assert all(m.ok for m in report.matches)
+    optimize_file(path, "all", "study", cfg, progress=False)
+    data = read_spot_data(path)
+    plans = {m: read_plan(path, m, data.n_spots).weights for m in ("4dro", "ipo", "ipro")}
+    for w in plans.values():
+        assert np.all(np.isfinite(w)) and w.min() >= cfg.min_spot_weight_mu
+    c = plan_objectives(data, cfg, plans)
+    assert c["ipo"]["nominal"] < c["4dro"]["nominal"]
+    assert c["ipo"]["nominal"] < c["ipro"]["nominal"]
+    assert c["ipro"]["ipro_worst"] < c["ipo"]["ipro_worst"]
+    assert c["4dro"]["worst_phase"] < c["ipo"]["worst_phase"]
