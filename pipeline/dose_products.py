@@ -125,3 +125,63 @@ class PhaseStack:
             if cols.size else np.zeros(0, dtype=np.int64)
         return sp.csc_array((self.data[idx].astype(np.float64), self.indices[idx], ptr),
                             shape=(self.n_vox, cols.size))
+
+
+@numba.njit(cache=True, nogil=True)
+def _layer_matrix(data, indices, indptr, cols, n_vox):
+    """The selected columns restricted to the rows they touch, in one pass, as CSR and CSC.
+
+    Returns ``rows`` (touched rows, sorted), the CSR arrays ``(rptr, ridx, rdata)`` of the
+    (n_rows, m) matrix and its CSC arrays ``(cptr, cidx, cdata)`` (float32, as stored)."""
+    m = cols.size
+    local = np.full(n_vox, -1, dtype=np.int32)
+    nnz = 0
+    for i in range(m):
+        c = cols[i]
+        nnz += indptr[c + 1] - indptr[c]
+        for p in range(indptr[c], indptr[c + 1]):
+            local[indices[p]] = 0
+    n_rows = 0
+    for v in range(n_vox):
+        if local[v] == 0:
+            n_rows += 1
+    rows = np.empty(n_rows, dtype=np.int64)
+    k = 0
+    for v in range(n_vox):
+        if local[v] == 0:
+            local[v] = k
+            rows[k] = v
+            k += 1
+    cptr = np.empty(m + 1, dtype=np.int64)
+    cidx = np.empty(nnz, dtype=np.int32)
+    cdata = np.empty(nnz, dtype=np.float32)
+    count = np.zeros(n_rows + 1, dtype=np.int64)
+    q = 0
+    cptr[0] = 0
+    for i in range(m):
+        c = cols[i]
+        for p in range(indptr[c], indptr[c + 1]):
+            r = local[indices[p]]
+            cidx[q] = r
+            cdata[q] = data[p]
+            count[r + 1] += 1
+            q += 1
+        cptr[i + 1] = q
+    rptr = np.cumsum(count)
+    fill = rptr[:-1].copy()
+    ridx = np.empty(nnz, dtype=np.int32)
+    rdata = np.empty(nnz, dtype=np.float32)
+    for i in range(m):
+        for p in range(cptr[i], cptr[i + 1]):
+            r = cidx[p]
+            ridx[fill[r]] = i
+            rdata[fill[r]] = cdata[p]
+            fill[r] += 1
+    return rows, rptr, ridx, rdata, cptr, cidx, cdata
+
+
+def layer_matrix(stack: PhaseStack, spots: np.ndarray, phases: np.ndarray):
+    """:func:`_layer_matrix` of a stack's (spot, phase) columns (see there)."""
+    cols = stack.columns(spots, np.broadcast_to(np.asarray(phases), np.shape(spots)))
+    return _layer_matrix(stack.data, stack.indices, stack.indptr,
+                         np.ascontiguousarray(cols, dtype=np.int64), stack.n_vox)

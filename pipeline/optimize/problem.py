@@ -25,22 +25,45 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
-from ipao.dose_products import PhaseStack
+from ipao.dose_products import PhaseStack, layer_matrix
 from ipao.objectives import ObjectiveSet
 
 
 @numba.njit(cache=True, nogil=True)
-def _gram_rows(indptr, indices, data, rows, weights, H):
-    """``H += sum_r weights_r a_r a_r^T`` over CSR rows ``rows`` (dense H, upper and lower)."""
+def _gram_upper(indptr, indices, data, rows, weights, U):
+    """``U += sum_r weights_r a_r a_r^T`` over CSR rows ``rows``, upper triangle only (columns
+    sorted within a row); float32 data, float64 accumulation."""
     for t in range(rows.size):
         r = rows[t]
         w = weights[t]
         a, b = indptr[r], indptr[r + 1]
         for p in range(a, b):
             j = indices[p]
-            wj = w * data[p]
-            for q in range(a, b):
-                H[j, indices[q]] += wj * data[q]
+            wj = w * np.float64(data[p])
+            for q in range(p, b):
+                U[j, indices[q]] += wj * np.float64(data[q])
+
+
+@numba.njit(cache=True, nogil=True)
+def _csr_matvec(indptr, indices, data, x, base, out):
+    """``out = base + M x`` for CSR M (float32 data, float64 accumulation)."""
+    for r in range(indptr.size - 1):
+        acc = 0.0
+        for p in range(indptr[r], indptr[r + 1]):
+            acc += np.float64(data[p]) * x[indices[p]]
+        out[r] = base[r] + acc
+
+
+@numba.njit(cache=True, nogil=True)
+def _csr_rmatvec(indptr, indices, data, y, out):
+    """``out = M^T y`` for CSR M, skipping the rows where y is zero."""
+    out[:] = 0.0
+    for r in range(indptr.size - 1):
+        yr = y[r]
+        if yr == 0.0:
+            continue
+        for p in range(indptr[r], indptr[r + 1]):
+            out[indices[p]] += np.float64(data[p]) * yr
 
 
 # --------------------------------------------------------------------------------------------
@@ -321,27 +344,56 @@ class LayerProblem:
                  spots: np.ndarray, phases: np.ndarray):
         self.spots = np.asarray(spots, dtype=np.int64)
         self.phases = np.broadcast_to(np.asarray(phases, dtype=np.int64), self.spots.shape)
-        full = stack.submatrix(self.spots, self.phases)
-        touched = np.zeros(stack.n_vox, dtype=bool)
-        touched[full.indices] = True
-        rows = np.flatnonzero(touched)
-        remap = np.full(stack.n_vox, -1, dtype=np.int64)
-        remap[rows] = np.arange(rows.size)
-        A = sp.csc_array((full.data, remap[full.indices].astype(np.int32), full.indptr),
-                         shape=(rows.size, self.spots.size))
-        self.A = A.tocsr()
-        self.AT = A.T.tocsr()  # (m, n_rows): fast gradient products
+        # one numba pass: touched rows, CSR and CSC of the layer's columns on them (float32)
+        rows, *arrays = layer_matrix(stack, self.spots, self.phases)
+        self._csr = tuple(arrays[:3])
+        self._csc = tuple(arrays[3:])
         self.rows = rows
+        self.n = self.spots.size
         constant_dose = np.asarray(constant_dose, dtype=np.float64)
         self.c = constant_dose[rows].copy()
         self.local = objset.restrict(rows, constant_dose)
-        self.n = self.spots.size
+        self._A = None
+        self._AT = None
         self._h: np.ndarray | None = None  # hess_diag of the last Hessian (incremental update)
-        self._H: np.ndarray | None = None
+        self._H: np.ndarray | None = None  # upper triangle of the last Hessian
+
+    @property
+    def A(self) -> sp.csr_array:
+        """(n_rows, m) CSR float64 (built on first use; the solvers use the float32 kernels)."""
+        if self._A is None:
+            ptr, idx, data = self._csr
+            self._A = sp.csr_array((data.astype(np.float64), idx, ptr),
+                                   shape=(self.rows.size, self.n))
+        return self._A
+
+    @property
+    def AT(self) -> sp.csr_array:
+        """(m, n_rows) CSR float64, the transpose of :attr:`A`."""
+        if self._AT is None:
+            ptr, idx, data = self._csc
+            self._AT = sp.csr_array((data.astype(np.float64), idx, ptr),
+                                    shape=(self.n, self.rows.size))
+        return self._AT
+
+    def matvec(self, v: np.ndarray, base: np.ndarray | None = None) -> np.ndarray:
+        """``base + A v`` (n_rows,), base default 0."""
+        out = np.empty(self.rows.size)
+        ptr, idx, data = self._csr
+        _csr_matvec(ptr, idx, data, np.ascontiguousarray(v, dtype=np.float64),
+                    np.zeros(self.rows.size) if base is None else base, out)
+        return out
+
+    def rmatvec(self, r: np.ndarray) -> np.ndarray:
+        """``A^T r`` (m,) (rows where r is zero are skipped)."""
+        out = np.empty(self.n)
+        ptr, idx, data = self._csr
+        _csr_rmatvec(ptr, idx, data, np.ascontiguousarray(r, dtype=np.float64), out)
+        return out
 
     def dose(self, x: np.ndarray) -> np.ndarray:
         """Dose on the touched rows, (n_rows,)."""
-        return self.c + self.A @ x
+        return self.matvec(x, self.c)
 
     def value(self, x: np.ndarray) -> float:
         return self.local.value(self.dose(x))
@@ -351,11 +403,11 @@ class LayerProblem:
 
     def value_grad(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         f, _, gd = self.local.evaluate(self.dose(x))
-        return f, self.AT @ gd
+        return f, self.rmatvec(gd)
 
     def hessp(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
         h = self.local.hess_diag(self.dose(x))
-        return self.AT @ (h * (self.A @ v))
+        return self.rmatvec(h * self.matvec(v))
 
     def hessian(self, x: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
         """Dense generalised Hessian ``A^T diag(h) A`` (m, m), from the active rows only.
@@ -373,9 +425,13 @@ class LayerProblem:
             rows = np.flatnonzero(h != self._h)
             dh = h[rows] - self._h[rows]
         if rows.size:
-            _gram_rows(self.A.indptr, self.A.indices, self.A.data, rows, dh, self._H)
+            ptr, idx, data = self._csr
+            _gram_upper(ptr, idx, data, rows, dh, self._H)
         self._h = h
-        return self._H.copy()
+        H = np.triu(self._H)
+        H += H.T
+        H[np.diag_indices_from(H)] *= 0.5
+        return H
 
     def line(self, d: np.ndarray, u: np.ndarray, alpha: float) -> tuple[float, float, float]:
         """Value, first and second derivative of ``alpha -> F(d + alpha u)`` at ``alpha``."""

@@ -22,6 +22,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 import scipy.linalg as sla
 from scipy.optimize import minimize
@@ -155,7 +156,164 @@ def _pdas(H: np.ndarray, c: np.ndarray, lower: np.ndarray, active: np.ndarray,
     return None
 
 
-def _primal_active_set(H: np.ndarray, c: np.ndarray, lower: np.ndarray, y0: np.ndarray,
+@numba.njit(cache=True, nogil=True)
+def _chol_delete(L, nf, k):
+    """Cholesky factor of the free block with its k-th variable removed (in place, O(nf^2)).
+
+    Rows k+1.. move up one; the superdiagonal they bring is rotated away with Givens rotations
+    on column pairs (``L L^T`` is invariant under column rotations)."""
+    for i in range(k, nf - 1):
+        for j in range(i + 2):
+            L[i, j] = L[i + 1, j]
+    for j in range(nf):
+        L[nf - 1, j] = 0.0
+    for j in range(k, nf - 1):
+        a = L[j, j]
+        b = L[j, j + 1]
+        if b == 0.0:
+            continue
+        r = np.hypot(a, b)
+        cs = a / r
+        sn = b / r
+        for i in range(j, nf - 1):
+            u = L[i, j]
+            v = L[i, j + 1]
+            L[i, j] = cs * u + sn * v
+            L[i, j + 1] = cs * v - sn * u
+        L[j, j + 1] = 0.0
+        if L[j, j] < 0.0:
+            for i in range(j, nf - 1):
+                L[i, j] = -L[i, j]
+
+
+@numba.njit(cache=True, nogil=True)
+def _chol_append(L, nf, H, free, j):
+    """Append variable j to the free block's Cholesky factor (O(nf^2)); returns False when the
+    new pivot is not safely positive (the caller refactorises)."""
+    for i in range(nf):
+        acc = H[free[i], j]
+        for q in range(i):
+            acc -= L[i, q] * L[nf, q]
+        L[nf, i] = acc / L[i, i]
+    d = H[j, j]
+    for q in range(nf):
+        d -= L[nf, q] * L[nf, q]
+    if not d > 1e-13 * H[j, j]:
+        return False
+    L[nf, nf] = np.sqrt(d)
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _chol_step(L, nf, free, g, p):
+    """``p[free] = -(L L^T)^{-1} g[free]``, p zero elsewhere."""
+    p[:] = 0.0
+    z = np.empty(nf)
+    for i in range(nf):
+        acc = -g[free[i]]
+        for q in range(i):
+            acc -= L[i, q] * z[q]
+        z[i] = acc / L[i, i]
+    for i in range(nf - 1, -1, -1):
+        acc = z[i]
+        for q in range(i + 1, nf):
+            acc -= L[q, i] * z[q]
+        z[i] = acc / L[i, i]
+    for i in range(nf):
+        p[free[i]] = z[i]
+
+
+@numba.njit(cache=True, nogil=True)
+def _grad(H, y, c, g):
+    n = c.size
+    for i in range(n):
+        acc = c[i]
+        for j in range(n):
+            acc += H[i, j] * y[j]
+        g[i] = acc
+
+
+@numba.njit(cache=True, nogil=True)
+def _pas_kernel(H, c, lower, y, W, L, free, nf, max_iter, tol):
+    """The primal active-set iteration of :func:`_primal_active_set` with the free block's
+    Cholesky factor updated (one row/column added or deleted, O(n^2)) instead of recomputed.
+    Returns the number of iterations, or -1 when a factorisation failed (caller falls back)."""
+    n = c.size
+    hits = np.empty(n, dtype=np.int64)
+    g = np.empty(n)
+    p = np.empty(n)
+    _grad(H, y, c, g)
+    single = False
+    refine = 0
+    for it in range(max_iter):
+        if nf:
+            _chol_step(L, nf, free, g, p)
+        else:
+            p[:] = 0.0
+        alpha = np.inf
+        for k in range(nf):
+            i = free[k]
+            if p[i] < 0.0:
+                r = (lower[i] - y[i]) / p[i]
+                if r < alpha:
+                    alpha = r
+        if alpha < 1.0:  # blocked: move to the bound(s) and fix them
+            thr = alpha * (1.0 + 1e-12) + 1e-300
+            nh = 0
+            for k in range(nf):
+                i = free[k]
+                hit = p[i] < 0.0 and (lower[i] - y[i]) / p[i] <= thr
+                y[i] += alpha * p[i]
+                if hit:
+                    y[i] = lower[i]
+                    W[i] = True
+                    hits[nh] = k
+                    nh += 1
+            for t in range(nh - 1, -1, -1):  # delete from the end: earlier positions stay
+                k = hits[t]
+                _chol_delete(L, nf, k)
+                for q in range(k, nf - 1):
+                    free[q] = free[q + 1]
+                nf -= 1
+            _grad(H, y, c, g)
+            if alpha == 0.0 and not single:
+                single = True  # a multiple release stepped nowhere: release one at a time
+            continue
+        for k in range(nf):
+            i = free[k]
+            y[i] = max(y[i] + p[i], lower[i])
+        _grad(H, y, c, g)
+        any_neg = False
+        best = 0
+        gbest = np.inf
+        for i in range(n):
+            if W[i] and g[i] < -tol:
+                any_neg = True
+                if g[i] < gbest:
+                    gbest = g[i]
+                    best = i
+        if not any_neg:
+            # iterative refinement of the free block (the factor was updated many times)
+            res = 0.0
+            for k in range(nf):
+                res = max(res, abs(g[free[k]]))
+            if res > tol and refine < 2:
+                refine += 1
+                continue
+            return it + 1
+        refine = 0
+        for i in range(n):
+            if W[i] and g[i] < -tol and (not single or i == best):
+                W[i] = False
+                if not _chol_append(L, nf, H, free, i):
+                    return -1
+                free[nf] = i
+                nf += 1
+        single = False
+    return max_iter
+
+
+def _primal_active_set_dense(H: np.ndarray, c: np.ndarray, lower: np.ndarray, y0: np.ndarray,
            active: np.ndarray | None = None, max_iter: int | None = None) -> np.ndarray:
     """Minimise ``1/2 y^T H y + c^T y`` subject to ``y >= lower`` exactly (H dense, pos. def.).
 
@@ -209,12 +367,49 @@ def _primal_active_set(H: np.ndarray, c: np.ndarray, lower: np.ndarray, y0: np.n
     return y
 
 
+def _primal_active_set(H: np.ndarray, c: np.ndarray, lower: np.ndarray, y0: np.ndarray,
+                       active: np.ndarray | None = None, max_iter: int | None = None) -> np.ndarray:
+    """Minimise ``1/2 y^T H y + c^T y`` subject to ``y >= lower`` exactly (H dense, pos. def.).
+
+    The primal active-set method of :func:`_primal_active_set_dense` (same iterates) with the
+    free block's Cholesky factor updated by one row/column per working-set change (numba,
+    O(n^2) per iteration) instead of refactorised; the free block is refined at the end. Falls
+    back to the dense version when an update loses positive definiteness.
+    """
+    n = c.size
+    lower = np.ascontiguousarray(np.broadcast_to(np.asarray(lower, dtype=np.float64), (n,)))
+    H = np.ascontiguousarray(H, dtype=np.float64)
+    c = np.ascontiguousarray(c, dtype=np.float64)
+    y = np.maximum(np.asarray(y0, dtype=np.float64), lower)
+    g = H @ y + c
+    W = (y <= lower) & (g > 0.0) if active is None else (np.asarray(active, bool) & (y <= lower))
+    W = np.ascontiguousarray(W)
+    scale = max(float(np.max(np.abs(c), initial=0.0)), float(np.max(np.abs(H @ y), initial=0.0)),
+                1e-300)
+    tol = 1e-14 * scale
+    max_iter = 10 * n + 20 if max_iter is None else max_iter
+    free = np.flatnonzero(~W).astype(np.int64)
+    L = np.zeros((n, n))
+    if free.size:
+        try:
+            L[:free.size, :free.size] = sla.cholesky(H[np.ix_(free, free)], lower=True,
+                                                     check_finite=False)
+        except np.linalg.LinAlgError:
+            return _primal_active_set_dense(H, c, lower, y0, active, max_iter)
+    free = np.concatenate([free, np.zeros(n - free.size, dtype=np.int64)])
+    it = _pas_kernel(H, c, lower, y, W, L, free, int(np.count_nonzero(~W)), int(max_iter), tol)
+    if it < 0:
+        return _primal_active_set_dense(H, c, lower, y0, active, max_iter)
+    return y
+
+
 def box_qp(H: np.ndarray, c: np.ndarray, lower: np.ndarray, y0: np.ndarray,
            active: np.ndarray | None = None) -> np.ndarray:
     """Minimise ``1/2 y^T H y + c^T y`` subject to ``y >= lower`` exactly (H dense, pos. def.).
 
     The primal-dual active-set method from the guess ``active`` first (fast when it settles),
-    else the primal active-set method from the feasible ``y0`` (finite, never cycles).
+    else the primal active-set method from the feasible ``y0`` (finite, never cycles; its
+    Cholesky factor is updated per working-set change, :func:`_primal_active_set`).
     """
     lower = np.asarray(lower, dtype=np.float64)
     y0 = np.maximum(np.asarray(y0, dtype=np.float64), lower)
@@ -249,7 +444,7 @@ def projected_newton(problem, x0: np.ndarray, lower: float | np.ndarray,
     evals += 1
     history.append(f)
     for it in range(1, max_iter + 1):  # noqa: B007
-        g = problem.AT @ gd
+        g = problem.rmatvec(gd) if hasattr(problem, "rmatvec") else problem.AT @ gd
         H = problem.hessian(x, d)
         # proximal regularisation keeps flat directions (spots touching no active voxel)
         # where they are and makes the QP strictly convex; it vanishes at a fixed point
@@ -260,7 +455,7 @@ def projected_newton(problem, x0: np.ndarray, lower: float | np.ndarray,
         dx = y - x
         if not np.any(dx):
             break
-        u = problem.A @ dx
+        u = problem.matvec(dx) if hasattr(problem, "matvec") else problem.A @ dx
         fy, _, gdy = problem.local.evaluate(d + u)
         evals += 1
         slope = float(g @ dx)
