@@ -1,6 +1,5 @@
 """The per-layer IPAO subproblem: the restricted problem, the box QP and the three solvers."""
 
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,7 +13,6 @@ from ipao.optimize.problem import FixedTiming, LayerProblem
 from ipao.optimize.solvers import _pdas, _primal_active_set, box_qp
 from synthetic import make_spot_data
 
-TINY = Path(__file__).resolve().parents[1] / "data" / "tiny.h5"
 LOWER = 0.02
 
 
@@ -127,10 +125,9 @@ def test_layer_budget_and_bad_method(small):
         solve_layer(obj, const, stack, sl, ph, x0, LOWER, method="simplex")
 
 
-@pytest.mark.skipif(not TINY.exists(), reason="data/tiny.h5 not generated yet")
-def test_layer_optimum_matches_clarabel_on_tiny():
+def test_layer_optimum_matches_clarabel_on_tiny(tiny_planned):
     from ipao.store import read_spot_data
-    data = read_spot_data(TINY)
+    data = read_spot_data(tiny_planned)
     sizes = np.bincount(data.spots.layer)
     layer = int(np.argmax(np.where(sizes <= 150, sizes, 0)))
     obj, const, stack, sl, ph, x0 = _instance(data, layer=layer)

@@ -2,7 +2,6 @@
 
 import dataclasses
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,7 +20,6 @@ from ipao.optimize.run import optimize_file, parse_methods, plan_objectives
 from ipao.store import read_plan, read_spot_data, write_spot_data
 from synthetic import make_spot_data
 
-TINY = Path(__file__).resolve().parents[1] / "data" / "tiny.h5"
 LOWER = 0.02
 
 
@@ -136,11 +134,9 @@ def test_fourdro_converged_matches_exact_epigraph(inst, cfg):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not TINY.exists(), reason="data/tiny.h5 not generated yet")
-def test_references_on_tiny(cfg):
-    data = read_spot_data(TINY)
-    if data.n_spots > 600:
-        pytest.skip("tiny.h5 too large for an exact Clarabel solve in the test budget")
+def test_references_on_tiny(cfg, tiny_planned):
+    data = read_spot_data(tiny_planned)
+    assert data.n_spots <= 600, "tiny grew too large for an exact Clarabel solve in the test budget"
     stack = PhaseStack(data.dose_influence)
     obj = ObjectiveSet.from_spot_data(cfg, data)
     x0 = uniform_start(stack, data, cfg)
