@@ -8,13 +8,12 @@ on the same slices.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from ipao.geometry import beam_direction
+from ipao.table_io import save_figure_atomic
 
 CONTOURS = (("CTV", "red"), ("CTV+1cm", "orange"), ("ITV", "magenta"), ("heart", "gold"),
             ("esophagus", "lime"), ("right lung", "deepskyblue"), ("left lung", "cyan"))
@@ -87,14 +86,8 @@ def plot_phantom(phantom, plan, path: str | Path) -> Path:
     handles.append(Line2D([], [], color="yellow", lw=2, marker=">", label="field (gantry angle)"))
     fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), fontsize=10)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.png", dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=150, format="png")
-        os.replace(tmp, path)
+        save_figure_atomic(fig, path, dpi=150)
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path

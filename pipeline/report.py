@@ -144,6 +144,10 @@ def ipao_layer_table(results_dir: Path) -> pd.DataFrame:
                "predicted_correct_mean": sampled["predicted_correct"].mean(),
                "predicted_correct_p5": np.percentile(sampled["predicted_correct"], 5),
                "predicted_correct_nominal": nominal["predicted_correct"].mean() if len(nominal) else np.nan,
+               "signal_correct_mean": sampled["signal_correct"].mean()
+               if "signal_correct" in sampled else np.nan,
+               "signal_correct_nominal": nominal["signal_correct"].mean()
+               if "signal_correct" in nominal and len(nominal) else np.nan,
                "iterations_mean": sampled["iterations"].mean()}
         if tim is not None and len(tim):
             t = tim["solve_ms"].to_numpy()
