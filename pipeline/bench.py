@@ -56,29 +56,24 @@ def run_bench(spot_file: str | Path, n_scenarios: int = 2, max_clarabel: int = 4
     from threadpoolctl import threadpool_limits
     from tqdm import tqdm
 
-    from ipao.config import load_experiment_config
-    from ipao.dose_products import PhaseStack
-    from ipao.motion import CycleSampler, Predictor
-    from ipao.objectives import ObjectiveSet
+    from ipao.config import DEFAULT_EXPERIMENT, load_experiment_config
+    from ipao.evaluate import RunSpec, load_context
+    from ipao.motion import Predictor
     from ipao.optimize.layer import LAYER_METHODS, solve_layer
-    from ipao.replay import IpaoSettings, replay, run_ipao, scenario_cover_ms
-    from ipao.store import list_plans, read_plan, read_spot_data
+    from ipao.replay import IpaoSettings, replay, run_ipao
+    from ipao.store import list_plans
 
-    cfg = load_experiment_config(config_file)
-    t0 = time.perf_counter()
-    data = read_spot_data(spot_file)
-    stack = PhaseStack(data.dose_influence)
-    data.dose_influence = [stack.phase_matrix(p) for p in range(stack.n_phases)]
-    load_s = time.perf_counter() - t0
     if "4dro" not in list_plans(spot_file):
         raise IpaoError(f"{spot_file}: no 4DRO plan (run `ipao optimize {spot_file} --method 4dro`)")
-    plans = {m: read_plan(spot_file, m, data.n_spots).weights
-             for m in list_plans(spot_file) if m in ("4dro", "ipo", "ipro")}
-    objset = ObjectiveSet.from_spot_data(cfg, data)
-    cover = scenario_cover_ms(data.spots, list(plans.values()), cfg.timing)
-    sampler = CycleSampler(data.mean_period_s, data.sd_period_s, cfg.breathing, cfg.seeds.evaluation,
-                           data.name)
-    scenarios = [sampler.scenario(i, cover) for i in range(n_scenarios)]
+    cfg = load_experiment_config(config_file)
+    t0 = time.perf_counter()
+    # the same loading as an evaluate worker: matrices, plans, scenario length, sampler
+    ctx = load_context(RunSpec(str(spot_file), str(config_file or DEFAULT_EXPERIMENT), ("4dro",),
+                               "study", n_scenarios, cfg.seeds.evaluation))
+    load_s = time.perf_counter() - t0
+    data, stack, objset = ctx["data"], ctx["stack"], ctx["objset"]
+    plans = ctx["plans"]
+    scenarios = [ctx["sampler"].scenario(i, ctx["cover"]) for i in range(n_scenarios)]
     predictor = Predictor("study", data.mean_period_s)
     out: dict = {"spot_file": str(spot_file), "phantom": data.name, "machine": machine(),
                  "n_spots": data.n_spots, "n_voxels": data.n_voxels, "nnz_total": stack.nnz,

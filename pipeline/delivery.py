@@ -149,9 +149,15 @@ def field_durations_ms(weights: np.ndarray, field: np.ndarray, layer: np.ndarray
     """
     x = np.asarray(weights, dtype=float)
     start = spot_start_times(x, field, layer, y_cm, z_cm, timing)
-    end = start + dose_rate_ms_per_mu(x, timing) * x
+    return field_end_ms(start, x, field, timing)
+
+
+def field_end_ms(start_ms: np.ndarray, weights: np.ndarray, field: np.ndarray,
+                 timing: TimingModel) -> np.ndarray:
+    """End of each field's last spot irradiation given the spot start times, ms, (n_fields,)."""
+    x = np.asarray(weights, dtype=float)
+    end = np.asarray(start_ms) + dose_rate_ms_per_mu(x, timing) * x
     field = np.asarray(field)
-    n_fields = int(field.max()) + 1 if field.size else 0
-    out = np.zeros(n_fields)
+    out = np.zeros(int(field.max()) + 1 if field.size else 0)
     np.maximum.at(out, field, end)
     return out

@@ -21,7 +21,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
@@ -58,7 +58,7 @@ class RunSpec:
 _CACHE: dict = {}
 
 
-def _context(spec: RunSpec) -> dict:
+def load_context(spec: RunSpec) -> dict:
     """Load (once per process) the spot data, plans and objective for ``spec``."""
     key = (spec.spot_file, spec.config_file, spec.methods)
     if _CACHE.get("key") == key:
@@ -99,7 +99,7 @@ def evaluate_chunk(task: tuple[RunSpec, tuple[int, ...]]) -> dict[str, np.ndarra
     from ipao.replay import experiment_ipao_settings, replay, run_ipao
 
     spec, indices = task
-    ctx = _context(spec)
+    ctx = load_context(spec)
     data, stack, cfg = ctx["data"], ctx["stack"], ctx["cfg"]
     predictor = Predictor(spec.predictor, data.mean_period_s)
     rows: dict[str, list] = {k: [] for k in ["scenario", "method", *metric_columns(),
@@ -303,10 +303,6 @@ def merge(out_dir: Path, parts: Path, chunks, chunk_path, spec: RunSpec, manifes
     write_frame_atomic(p, cyc, f"ipao evaluate breathing cycles phantom={manifest['phantom']} seed={manifest['seed']}")
     files.append(p)
     return files
-
-
-def spec_as_dict(spec: RunSpec) -> dict:
-    return asdict(spec)
 
 
 def scenarios_per_second(summary: dict) -> float:

@@ -13,7 +13,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ipao.config import ExperimentConfig, TimingModel
-from ipao.delivery import dose_rate_ms_per_mu, field_durations_ms, layer_slices, spot_intervals_ms
+from ipao.delivery import (
+    dose_rate_ms_per_mu,
+    field_durations_ms,
+    field_end_ms,
+    layer_slices,
+    spot_start_times,
+)
 from ipao.dose_products import PhaseStack
 from ipao.motion import BreathingScenario, Predictor
 from ipao.store import SpotTable
@@ -72,24 +78,10 @@ def replay(stack: PhaseStack, spots: SpotTable, weights: np.ndarray, scenario: B
            timing: TimingModel) -> Delivery:
     """Deliver a fixed plan in a scenario; the 4D dose on the reference phase."""
     w = np.asarray(weights, dtype=np.float64)
-    start = _start_times(spots, w, timing)
+    start = spot_start_times(w, spots.field, spots.layer, spots.y_cm, spots.z_cm, timing)
     phases = scenario.phase_at(spots.field, start)
     dose = stack.dose(phases, w)
-    return Delivery(dose, w, start, phases, _durations(spots, w, start, timing))
-
-
-def _start_times(spots: SpotTable, w: np.ndarray, timing: TimingModel) -> np.ndarray:
-    interval = spot_intervals_ms(w, spots.field, spots.layer, spots.y_cm, spots.z_cm, timing)
-    start = np.concatenate([[0.0], np.cumsum(interval[:-1])])
-    first = np.flatnonzero(np.r_[True, spots.field[1:] != spots.field[:-1]])
-    return start - np.repeat(start[first], np.diff(np.r_[first, spots.field.size]))
-
-
-def _durations(spots: SpotTable, w: np.ndarray, start: np.ndarray, timing: TimingModel) -> np.ndarray:
-    end = start + dose_rate_ms_per_mu(w, timing) * w
-    out = np.zeros(spots.n_fields)
-    np.maximum.at(out, spots.field, end)
-    return out
+    return Delivery(dose, w, start, phases, field_end_ms(start, w, spots.field, timing))
 
 
 @dataclass
@@ -211,7 +203,7 @@ def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
         field_end[f] = end_last
         t_next = end_last + timing.energy_switch_ms
     layers = {k: np.asarray(v) for k, v in rec.items()}
-    return Delivery(delivered, x, start, phases, _durations(spots, x, start, timing), layers)
+    return Delivery(delivered, x, start, phases, field_end_ms(start, x, spots.field, timing), layers)
 
 
 def _times_from(spots: SpotTable, x: np.ndarray, idx: np.ndarray, t_first: float,
@@ -221,14 +213,9 @@ def _times_from(spots: SpotTable, x: np.ndarray, idx: np.ndarray, t_first: float
     The first spot of ``idx`` starts at ``t_first`` (ms in its field); spots of later fields
     start their own clock at 0.
     """
-    sub = SpotTable(spots.field[idx], spots.layer[idx], spots.energy_mev[idx], spots.y_cm[idx],
-                    spots.z_cm[idx])
-    interval = spot_intervals_ms(x[idx], sub.field, sub.layer, sub.y_cm, sub.z_cm, timing)
-    t = np.concatenate([[0.0], np.cumsum(interval[:-1])])
-    first = np.flatnonzero(np.r_[True, sub.field[1:] != sub.field[:-1]])
-    base = np.repeat(t[first], np.diff(np.r_[first, sub.field.size]))
-    t = t - base
-    t[sub.field == sub.field[0]] += t_first
+    field = spots.field[idx]
+    t = spot_start_times(x[idx], field, spots.layer[idx], spots.y_cm[idx], spots.z_cm[idx], timing)
+    t[field == field[0]] += t_first
     return t
 
 

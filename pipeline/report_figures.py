@@ -167,6 +167,16 @@ def _plan_times(data, weights: np.ndarray, cfg: ExperimentConfig) -> np.ndarray:
     return spot_start_times(weights, s.field, s.layer, s.y_cm, s.z_cm, cfg.timing)
 
 
+def _planned_delivery(spot_file, config_file):
+    """(spot data, 4DRO weights, config, planned spot start times) or None without a plan."""
+    loaded = _load_plan(Path(spot_file))
+    if loaded is None:
+        return None
+    data, w = loaded
+    cfg = _config(config_file)
+    return data, w, cfg, _plan_times(data, w, cfg)
+
+
 def _signal(fb: FieldBreathing, t_ms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     a, rising = fb.state(t_ms)
     return a, phase_of(a, rising)
@@ -198,12 +208,10 @@ def plot_breathing(spot_file: str | Path, out_path: str | Path, results_dir: str
     phase, consecutive energy layers in alternating colours; (c) the same in the sampled scenario.
     Returns None if the spot file or its 4DRO plan is absent.
     """
-    loaded = _load_plan(Path(spot_file))
-    if loaded is None:
+    planned = _planned_delivery(spot_file, config_file)
+    if planned is None:
         return None
-    data, w = loaded
-    cfg = _config(config_file)
-    t_spot = _plan_times(data, w, cfg)
+    data, w, cfg, t_spot = planned
     f0 = data.spots.field == data.spots.field.min()
     t_end = n_cycles * 1000.0 * data.mean_period_s
     cover = np.full(data.spots.n_fields, max(t_end, float(t_spot.max())) + 1.0)
@@ -319,12 +327,10 @@ def plot_prediction(spot_file: str | Path, out_path: str | Path, results_dir: st
     re-optimization point on; bottom: true and predicted phase of every spot of the next layer.
     Returns None if the spot file or its 4DRO plan is absent, or no re-optimization point exists.
     """
-    loaded = _load_plan(Path(spot_file))
-    if loaded is None:
+    planned = _planned_delivery(spot_file, config_file)
+    if planned is None:
         return None
-    data, w = loaded
-    cfg = _config(config_file)
-    t_spot = _plan_times(data, w, cfg)
+    data, w, cfg, t_spot = planned
     cover = np.array([t_spot[data.spots.field == f].max() + 5000.0 for f in range(data.spots.n_fields)])
     scenarios = _sampled_scenarios(results_dir, data.name, data, cfg, cover, n_scenarios)
     predictor = Predictor(predictor_kind, data.mean_period_s)

@@ -324,8 +324,8 @@ class LayerProblem:
 
         f(x) = F(c + sum_{k in layer} p_k^{s_k} x_k)
 
-    The layer's columns are extracted once (``PhaseStack.submatrix``) and restricted to the rows
-    they touch; the objective is restricted to those rows with the untouched rows' contribution
+    The layer's columns are extracted once (:func:`ipao.dose_products.layer_matrix`) and
+    restricted to the rows they touch; the objective is restricted to those rows with the untouched rows' contribution
     kept as a constant (:meth:`ObjectiveSet.restrict`), so values are those of the full problem.
 
     Attributes
