@@ -27,6 +27,7 @@ import scipy.sparse as sp
 
 from .atomic import atomic_path
 from .errors import StoreError
+from .sparse import csc_view
 
 FORMAT_NAME = "ipao-spot-data"
 SCHEMA_VERSION = 1
@@ -486,22 +487,47 @@ def _attr(obj, key: str, src: str, where: str):
     return obj.attrs[key]
 
 
-def _read_matrix(h5: h5py.File, phase: int, n_vox: int, n_spots: int, src: str) -> sp.csc_array:
-    key = f"dose/phase_{phase:02d}"
+def _read_matrices(h5: h5py.File, n_phases: int, n_vox: int, n_spots: int,
+                   src: str) -> list[sp.csc_array]:
+    """Every phase's matrix, read into one float32 and one int32 buffer, phase after phase.
+
+    The matrices returned are views on consecutive slices of those buffers, so that
+    :class:`ipao.dose.products.PhaseStack` can use them as they are: a stack built from
+    separately read phases held the file twice while it was copied (P114: 4.1 GB of
+    matrices, 12 GB peak per evaluate worker). Each phase is validated before the next is read.
+    """
+    keys = [f"dose/phase_{p:02d}" for p in range(n_phases)]
+    sizes = []
+    for key in keys:
+        _check_matrix_layout(h5, key, src)
+        sizes.append(int(h5[key + "/data"].shape[0]))
+        if int(h5[key + "/indices"].shape[0]) != sizes[-1]:
+            raise StoreError(f"{src}: '/{key}' is not a valid CSC matrix (indptr/indices/data disagree)")
+    offsets = np.concatenate([[0], np.cumsum(sizes, dtype=np.int64)])
+    data_all = np.empty(int(offsets[-1]), dtype=np.float32)
+    indices_all = np.empty(int(offsets[-1]), dtype=np.int32)
+    mats = []
+    for p, key in enumerate(keys):
+        lo, hi = int(offsets[p]), int(offsets[p + 1])
+        mats.append(_read_matrix(h5, key, n_vox, n_spots, src, data_all[lo:hi],
+                                 indices_all[lo:hi]))
+    return mats
+
+
+def _read_matrix(h5: h5py.File, key: str, n_vox: int, n_spots: int, src: str,
+                 data: np.ndarray, indices: np.ndarray) -> sp.csc_array:
+    """One phase's CSC matrix, its data and row indices read into ``data`` and ``indices``
+    (float32 and int32 arrays of its nonzero count)."""
     g = _group(h5, key, src)
     shape = tuple(typed_attr(g, "shape", src, key, "int", (2,), lo=0).tolist())
     if shape != (n_vox, n_spots):
         raise StoreError(f"{src}: '/{key}' has shape {shape}, expected (voxels, spots) = "
                          f"({n_vox}, {n_spots})")
-    data = _dataset(h5, key + "/data", src, 1, "float")
-    indices = _dataset(h5, key + "/indices", src, 1, "int")
+    _read_into(h5, key + "/data", src, data)
+    _read_into(h5, key + "/indices", src, indices)
     indptr = _dataset(h5, key + "/indptr", src, 1, "int")
-    if data.dtype != np.float32:
-        raise StoreError(f"{src}: '/{key}/data' has dtype {data.dtype}, expected float32")
-    if not np.issubdtype(indices.dtype, np.integer) or not np.issubdtype(indptr.dtype, np.integer):
-        raise StoreError(f"{src}: '/{key}' indices/indptr must be integer arrays")
     if indptr.size != n_spots + 1 or indptr[0] != 0 or indptr[-1] != data.size \
-            or indices.size != data.size or np.any(np.diff(indptr) < 0):
+            or np.any(np.diff(indptr) < 0):
         raise StoreError(f"{src}: '/{key}' is not a valid CSC matrix (indptr/indices/data disagree)")
     if indices.size and (indices.min() < 0 or indices.max() >= n_vox):
         raise StoreError(f"{src}: '/{key}/indices' has row indices outside 0..{n_vox - 1}")
@@ -510,8 +536,28 @@ def _read_matrix(h5: h5py.File, phase: int, n_vox: int, n_spots: int, src: str) 
         raise StoreError(f"{src}: '/{key}/data' has {int((~finite).sum())} NaN/Inf entries")
     if np.any(data < 0):
         raise StoreError(f"{src}: '/{key}/data' has {int((data < 0).sum())} negative dose entries")
-    return sp.csc_array((data, indices.astype(np.int32, copy=False), indptr.astype(np.int64, copy=False)),
-                        shape=shape)
+    # a view on the caller's buffers; the pointers take the int32 of the row indices (through
+    # scipy's constructor, int64 pointers made it copy the indices to int64, twice their size)
+    if data.size > np.iinfo(np.int32).max:
+        raise StoreError(f"{src}: '/{key}' has more than 2^31 nonzeros (split the phase's spots)")
+    return csc_view(data, indices, indptr, shape)
+
+
+def _read_into(h5: h5py.File, key: str, src: str, out: np.ndarray) -> None:
+    """Dataset ``/key`` (1-D, as many elements as ``out``) read into ``out``, converting."""
+    obj = h5[key]
+    try:
+        if obj.dtype == out.dtype:
+            obj.read_direct(out)
+        else:  # e.g. int64 row indices written by another planning system
+            vals = obj[()]
+            if vals.dtype.kind in "iu" and vals.size and (
+                    vals.min() < np.iinfo(out.dtype).min or vals.max() > np.iinfo(out.dtype).max):
+                raise StoreError(f"{src}: '/{key}' has values outside the {out.dtype} range")
+            out[...] = vals
+    except (OSError, TypeError, ValueError) as exc:
+        raise StoreError(f"{src}: cannot read '/{key}' (file truncated or corrupt: "
+                         f"{str(exc)[:80]})") from None
 
 
 def _check_matrix_layout(h5: h5py.File, key: str, src: str) -> None:
@@ -564,7 +610,7 @@ def read_spot_data(path: str | Path, matrices: bool = True, extras: bool = False
                              f"'/motion' says n_phases = {n_phases}")
         n_spots = len(spots)
         if matrices:
-            mats = [_read_matrix(h5, p, n_vox, n_spots, src) for p in range(n_phases)]
+            mats = _read_matrices(h5, n_phases, n_vox, n_spots, src)
         else:
             mats = []
             for p in range(n_phases):

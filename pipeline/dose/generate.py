@@ -129,20 +129,27 @@ def nominal_oar_d2(data, experiment=None, weights: np.ndarray | None = None) -> 
     from .products import PhaseStack
 
     cfg = experiment if experiment is not None else load_experiment_config()
-    stack = PhaseStack(data.dose_influence)
+    # one phase at a time: a stack of all phases would copy matrices that generate holds as
+    # separate arrays (P114: 4 GB); a one-phase stack is a view
+    phase_stacks = [PhaseStack([m]) for m in data.dose_influence]
     sp_ = data.spots
+    n = data.n_spots
     if weights is None:
         ctv = data.rois["CTV"]
-        d1 = stack.dose(np.full(stack.n_spots, data.reference_phase), np.ones(stack.n_spots))
+        d1 = phase_stacks[data.reference_phase].dose(0, np.ones(n))
         v = data.voxel_volume[ctv]
         mean = float(np.dot(v, d1[ctv]) / v.sum())
-        weights = np.full(stack.n_spots, max(cfg.prescription_gy / mean, cfg.min_spot_weight_mu))
+        weights = np.full(n, max(cfg.prescription_gy / mean, cfg.min_spot_weight_mu))
     x = np.asarray(weights, float)
     need = field_durations_ms(x, sp_.field, sp_.layer, sp_.y_cm, sp_.z_cm, cfg.timing)
     cover = 1.5 * need + 4000.0 * data.mean_period_s
     sc = nominal_scenario(data.mean_period_s, cover, cfg.breathing)
     t = spot_start_times(x, sp_.field, sp_.layer, sp_.y_cm, sp_.z_cm, cfg.timing)
-    dose = stack.dose(sc.phase_at(sp_.field, t).astype(np.int64), x)
+    phases = sc.phase_at(sp_.field, t).astype(np.int64)
+    dose = np.zeros(data.n_voxels)
+    for p, st in enumerate(phase_stacks):
+        spots = np.flatnonzero(phases == p)
+        st.dose(0, x[spots], spots, out=dose)
     out = {}
     for roi in ("heart", "esophagus", "CTV"):
         rows = data.rois[roi]

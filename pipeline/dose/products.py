@@ -18,6 +18,8 @@ import numba
 import numpy as np
 import scipy.sparse as sp
 
+from ..core.sparse import csc_view
+
 
 @numba.njit(cache=True, nogil=True)
 def _accumulate(data, indices, indptr, cols, x, out):
@@ -40,21 +42,61 @@ def _project(data, indices, indptr, cols, r, out):
         out[i] = acc
 
 
+def _end_to_end(arrays: list[np.ndarray]) -> np.ndarray | None:
+    """One array over ``arrays`` when they lie end to end in one buffer (else ``None``).
+
+    :func:`ipao.core.store.read_spot_data` reads every phase into one buffer; a stack over
+    such matrices is then a view instead of a second copy of the whole file.
+    """
+    first = arrays[0]
+    base = first if first.base is None else first.base
+    if not isinstance(base, np.ndarray) or base.ndim != 1 or base.dtype != first.dtype \
+            or not base.flags.c_contiguous:
+        return None
+    start = first.__array_interface__["data"][0]
+    pos = start
+    for a in arrays:
+        if a.dtype != first.dtype or not a.flags.c_contiguous or a.ndim != 1 \
+                or (a.size and a.__array_interface__["data"][0] != pos) \
+                or (a.size and a.base is not base and a is not base):
+            return None
+        pos += a.nbytes
+    offset = (start - base.__array_interface__["data"][0]) // base.itemsize
+    total = (pos - start) // base.itemsize
+    if offset < 0 or offset + total > base.size:
+        return None
+    return base[offset:offset + total]
+
+
+def _stacked(arrays: list[np.ndarray], dtype) -> np.ndarray:
+    """``arrays`` as one ``dtype`` array: a view when they already lie end to end, else a copy."""
+    if all(a.dtype == dtype for a in arrays):
+        view = _end_to_end(arrays)
+        if view is not None:
+            return view
+    return np.concatenate([a.astype(dtype, copy=False) for a in arrays])
+
+
 class PhaseStack:
     """All phases' dose-influence matrices stacked column-wise (one CSC, float32).
 
     Parameters
     ----------
     matrices : list of sparse arrays, each (n_vox, n_spots), Gy/MU
-        One per phase, already mapped to the reference phase.
+        One per phase, already mapped to the reference phase. When their data and row indices
+        lie end to end in one float32 and one int32 buffer (as
+        :func:`ipao.core.store.read_spot_data` reads them), the stack shares that memory.
 
     Attributes
     ----------
-    data : (nnz,) float32; indices : (nnz,) int32; indptr : (n_phases * n_spots + 1,) int64
+    data : (nnz,) float32; indices : (nnz,) int32; indptr : (n_phases * n_grid + 1,) int64
+        The stored CSC arrays. For a stack made by :meth:`restricted` they are the parent's
+        (column ``s * n_spots + k`` is then found through a column map; use :meth:`columns`).
     """
 
     def __init__(self, matrices: list):
-        mats = [sp.csc_array(m) for m in matrices]
+        # CSC input is used as it is: scipy's constructor would copy views of a larger buffer
+        mats = [m if sp.issparse(m) and m.format == "csc" else sp.csc_array(m) for m in matrices]
         if not mats:
             raise ValueError("no dose-influence matrices")
         self.n_vox, self.n_spots = mats[0].shape
@@ -64,29 +106,68 @@ class PhaseStack:
                 raise ValueError("all phases' matrices must have the same shape")
             if not m.has_sorted_indices:
                 m.sort_indices()
-        self.data = np.concatenate([m.data.astype(np.float32, copy=False) for m in mats])
-        self.indices = np.concatenate([m.indices.astype(np.int32, copy=False) for m in mats])
+        self.data = _stacked([m.data for m in mats], np.float32)
+        self.indices = _stacked([m.indices for m in mats], np.int32)
         nnz = np.cumsum([0] + [m.nnz for m in mats])
         self.indptr = np.concatenate(
             [mats[0].indptr[:1].astype(np.int64)]
             + [m.indptr[1:].astype(np.int64) + nnz[p] for p, m in enumerate(mats)])
+        self._colmap: np.ndarray | None = None
+
+    def restricted(self, spots: np.ndarray) -> PhaseStack:
+        """The stack of the spots ``spots`` only, sharing this stack's memory (no copy).
+
+        Parameters
+        ----------
+        spots : (m,) int
+            Indices of the kept spots (a filtered plan's spot set, docs/method.md §7.1.1).
+
+        Returns
+        -------
+        PhaseStack with n_spots = m, whose spot j is this stack's spot ``spots[j]``. Products
+        visit the same stored columns as this stack would, so every dose and projection is
+        bit-identical to one made from copied columns; P114 saves 3.3 GB.
+        """
+        spots = np.asarray(spots, dtype=np.int64)
+        if spots.ndim != 1 or (spots.size and (spots.min() < 0 or spots.max() >= self.n_spots)):
+            raise ValueError("spots must be a 1-D array of indices into the stack's spots")
+        out = object.__new__(PhaseStack)
+        out.n_vox, out.n_spots, out.n_phases = self.n_vox, int(spots.size), self.n_phases
+        out.data, out.indices, out.indptr = self.data, self.indices, self.indptr
+        out._colmap = self.columns(np.tile(spots, self.n_phases),
+                                   np.repeat(np.arange(self.n_phases), spots.size))
+        return out
+
+    @property
+    def is_compact(self) -> bool:
+        """True when column ``s * n_spots + k`` of ``indptr`` is spot k in phase s (no map)."""
+        return self._colmap is None
 
     def phase_matrix(self, phase: int) -> sp.csc_array:
-        """The matrix of one phase as a scipy CSC array sharing this stack's memory."""
+        """The matrix of one phase as a scipy CSC array (float32), sharing this stack's memory
+        (a copy of the columns for a :meth:`restricted` stack)."""
+        if not self.is_compact:
+            cols = self._colmap[phase * self.n_spots:(phase + 1) * self.n_spots]
+            idx, ptr = _gather_ranges(self.indptr[cols], self.indptr[cols + 1])
+            return sp.csc_array((self.data[idx], self.indices[idx], ptr),
+                                shape=(self.n_vox, self.n_spots))
         a, b = phase * self.n_spots, (phase + 1) * self.n_spots
         ptr = self.indptr[a:b + 1]
         lo, hi = int(ptr[0]), int(ptr[-1])
-        return sp.csc_array((self.data[lo:hi], self.indices[lo:hi], ptr - lo),
-                            shape=(self.n_vox, self.n_spots))
+        return csc_view(self.data[lo:hi], self.indices[lo:hi], ptr - lo,
+                        (self.n_vox, self.n_spots))
 
     @property
     def nnz(self) -> int:
+        if not self.is_compact:
+            return int(np.sum(self.indptr[self._colmap + 1] - self.indptr[self._colmap]))
         return int(self.data.size)
 
     def columns(self, spots: np.ndarray, phases: np.ndarray) -> np.ndarray:
-        """Stacked column index of each (spot, phase) pair."""
-        return (np.asarray(phases, dtype=np.int64) * self.n_spots
+        """Stored column index of each (spot, phase) pair, (len(spots),) int64."""
+        cols = (np.asarray(phases, dtype=np.int64) * self.n_spots
                 + np.asarray(spots, dtype=np.int64))
+        return cols if self._colmap is None else self._colmap[cols]
 
     def dose(self, phases: np.ndarray, weights: np.ndarray, spots: np.ndarray | None = None,
              out: np.ndarray | None = None) -> np.ndarray:
@@ -118,13 +199,21 @@ class PhaseStack:
     def submatrix(self, spots: np.ndarray, phases: np.ndarray) -> sp.csc_array:
         """The selected columns as a float64 CSC array (n_vox, len(spots)) — for small problems."""
         cols = self.columns(spots, np.broadcast_to(np.asarray(phases), np.shape(spots)))
-        starts, stops = self.indptr[cols], self.indptr[cols + 1]
-        lengths = stops - starts
-        ptr = np.concatenate([[0], np.cumsum(lengths)])
-        idx = np.concatenate([np.arange(a, b) for a, b in zip(starts, stops, strict=True)]) \
-            if cols.size else np.zeros(0, dtype=np.int64)
+        idx, ptr = _gather_ranges(self.indptr[cols], self.indptr[cols + 1])
         return sp.csc_array((self.data[idx].astype(np.float64), self.indices[idx], ptr),
                             shape=(self.n_vox, cols.size))
+
+
+def _gather_ranges(starts: np.ndarray, stops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions ``starts[i]:stops[i]`` concatenated, and the CSC pointer of those runs."""
+    lengths = np.asarray(stops, dtype=np.int64) - np.asarray(starts, dtype=np.int64)
+    ptr = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    if not lengths.size or ptr[-1] == 0:
+        return np.zeros(0, dtype=np.int64), ptr
+    # position j of run i is starts[i] + (j - ptr[i])
+    idx = np.arange(ptr[-1], dtype=np.int64) + np.repeat(np.asarray(starts, np.int64) - ptr[:-1],
+                                                         lengths)
+    return idx, ptr
 
 
 @numba.njit(cache=True, nogil=True)

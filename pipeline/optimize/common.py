@@ -68,7 +68,9 @@ def restrict_to_spots(data: SpotData, spots: np.ndarray, matrices: list | None =
     spots : (m,) int
         Sorted indices into ``data.spots`` (the spots a filtered plan kept).
     matrices : list of (n_vox, n_spots) sparse arrays, optional
-        The phases' matrices to take the columns from (default ``data.dose_influence``).
+        The phases' matrices to take the columns from (default ``data.dose_influence``); an
+        empty list gives a SpotData without matrices, for callers that work through
+        :meth:`ipao.dose.products.PhaseStack.restricted` instead.
 
     Returns
     -------

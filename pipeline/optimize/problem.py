@@ -497,6 +497,9 @@ class ScenarioSet:
     def _run_groups(self, kernel, vector, out):
         """``kernel`` on every scenario group (rows ``lo:hi`` of ``out``), in parallel threads."""
         st = self.view.stack
+        # the shared kernels address column s * n_spots + k directly (RobustRows builds a
+        # compact stack of its own rows, also from a restricted stack)
+        assert st.is_compact
 
         def one(group):
             lo, hi, S, perm = group

@@ -255,13 +255,14 @@ def optimize_file(path: str | Path, methods: str | Iterable[str] = "all",
     summary["spots"] = {"grid": n_grid, "plan": n_grid if plan_spots is None
                         else int(plan_spots.size), "filtering": bool(cfg.filtering.enabled)}
 
-    # IPO, IPRO and the comparison work on the plan's spot set only (docs/method.md §6): the
-    # removed spots are not variables, not delivered and take no delivery time
+    # IPO, IPRO and the comparison work on the plan's spot set only (docs/method.md §6): the are not variables, not delivered and take no delivery time
+    # removed spots are not variables, not delivered and take no delivery time. The restricted
+    # stack shares the file's buffers (copying the kept columns cost P114 3.3 GB at the peak),
+    # so the restricted SpotData carries no matrices of its own: every product goes through it.
     if plan_spots is not None:
-        data = restrict_to_spots(data, plan_spots)
+        data = restrict_to_spots(data, plan_spots, matrices=[])
         del rr
-        stack = PhaseStack(data.dose_influence)
-        data.dose_influence = [stack.phase_matrix(p) for p in range(stack.n_phases)]
+        stack = stack.restricted(plan_spots)
         rr = RobustRows(stack, objset)
 
     def on_plan(w):

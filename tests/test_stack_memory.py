@@ -1,0 +1,118 @@
+"""The phase stack holds the spot file's matrices once (issue 13, memory).
+
+* ``read_spot_data`` lays every phase end to end in one buffer, and a stack over those
+  matrices is a view of it, not a copy;
+* a stack restricted to a plan's spot set shares the parent's memory and gives, bit for bit,
+  the products of a stack built from copied columns (``restrict_to_spots``);
+* matrices that do not lie end to end (the generic case) are still stacked correctly.
+"""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from ipao.core.store import read_spot_data, write_spot_data
+from ipao.dose.products import PhaseStack, layer_matrix
+from ipao.optimize.common import restrict_to_spots
+from ipao.optimize.objectives import ObjectiveSet
+from ipao.optimize.problem import PowerMean, RobustRows, ScenarioSet
+from synthetic import make_spot_data
+
+
+@pytest.fixture(scope="module")
+def stored(tmp_path_factory):
+    data = make_spot_data(n_spots_per_layer=20, n_layers=3, seed=11)
+    path = tmp_path_factory.mktemp("mem") / "syn.h5"
+    write_spot_data(path, data)
+    return data, path
+
+
+def test_read_matrices_lie_end_to_end_and_the_stack_is_a_view(stored):
+    data, path = stored
+    back = read_spot_data(path)
+    stack = PhaseStack(back.dose_influence)
+    for p, m in enumerate(back.dose_influence):
+        assert np.shares_memory(stack.data, m.data)
+        assert np.shares_memory(stack.indices, m.indices)
+        ref = sp.csc_array(data.dose_influence[p])
+        assert (abs(stack.phase_matrix(p) - ref.astype(np.float32)) > 0).nnz == 0
+    assert stack.nnz == sum(m.nnz for m in data.dose_influence)
+
+
+def test_matrices_in_separate_buffers_are_copied_into_one_stack(stored):
+    data, _ = stored
+    mats = [sp.csc_array(m).astype(np.float32) for m in data.dose_influence]
+    stack = PhaseStack(mats)
+    assert not np.shares_memory(stack.data, mats[0].data)
+    rng = np.random.default_rng(2)
+    phases = rng.integers(0, len(mats), data.n_spots)
+    x = rng.uniform(0.1, 2.0, data.n_spots)
+    want = sum(m.astype(np.float64) @ np.where(phases == p, x, 0.0) for p, m in enumerate(mats))
+    assert np.allclose(stack.dose(phases, x), want, rtol=1e-12, atol=0)
+
+
+def test_a_view_of_part_of_a_buffer_is_not_mistaken_for_the_whole(stored):
+    # two phases whose data are slices of one buffer with a gap between them
+    data, _ = stored
+    m0, m1 = (sp.csc_array(m).astype(np.float32) for m in data.dose_influence[:2])
+    buf = np.concatenate([m0.data, np.full(5, 7.0, np.float32), m1.data])
+    a = sp.csc_array((buf[:m0.nnz], m0.indices, m0.indptr), shape=m0.shape)
+    b = sp.csc_array((buf[m0.nnz + 5:], m1.indices, m1.indptr), shape=m1.shape)
+    stack = PhaseStack([a, b])
+    assert np.array_equal(stack.data, np.concatenate([m0.data, m1.data]))
+
+
+def test_restricted_stack_shares_memory_and_equals_copied_columns(stored):
+    data, path = stored
+    back = read_spot_data(path)
+    full = PhaseStack(back.dose_influence)
+    rng = np.random.default_rng(5)
+    keep = np.sort(rng.choice(back.n_spots, size=back.n_spots * 2 // 3, replace=False))
+    restricted = full.restricted(keep)
+    copied = PhaseStack(restrict_to_spots(back, keep).dose_influence)
+    assert restricted.data is full.data and restricted.n_spots == keep.size
+    assert restricted.nnz == copied.nnz
+    m = keep.size
+    phases = rng.integers(0, full.n_phases, m)
+    x = rng.uniform(0.0, 2.0, m)
+    r = rng.normal(size=full.n_vox)
+    assert np.array_equal(restricted.dose(phases, x), copied.dose(phases, x))
+    assert np.array_equal(restricted.project(phases, r), copied.project(phases, r))
+    sub = np.arange(0, m, 3)
+    assert np.array_equal(restricted.dose(phases[sub], x[sub], sub),
+                          copied.dose(phases[sub], x[sub], sub))
+    for a, b in zip(layer_matrix(restricted, sub, phases[sub]),
+                    layer_matrix(copied, sub, phases[sub]), strict=True):
+        assert np.array_equal(a, b)
+    for p in range(full.n_phases):
+        pa, pb = restricted.phase_matrix(p), copied.phase_matrix(p)
+        assert np.array_equal(pa.indptr, pb.indptr) and np.array_equal(pa.data, pb.data)
+        assert np.array_equal(pa.indices, pb.indices)
+    sa, sb = restricted.submatrix(sub, phases[sub]), copied.submatrix(sub, phases[sub])
+    assert (abs(sa - sb) > 0).nnz == 0
+
+
+def test_robust_scenarios_on_a_restricted_stack_equal_the_copied_ones(stored):
+    from ipao.core.config import load_experiment_config
+    data, path = stored
+    back = read_spot_data(path)
+    full = PhaseStack(back.dose_influence)
+    keep = np.arange(1, back.n_spots, 2)
+    restricted = full.restricted(keep)
+    copied = PhaseStack(restrict_to_spots(back, keep).dose_influence)
+    obj = ObjectiveSet.from_spot_data(load_experiment_config(), back)
+    rng = np.random.default_rng(9)
+    scen = [rng.integers(0, full.n_phases, keep.size) for _ in range(5)]
+    x = rng.uniform(0.1, 2.0, keep.size)
+    f1, g1 = ScenarioSet(restricted, obj, scen, 0, PowerMean(8.0),
+                         RobustRows(restricted, obj)).value_grad(x)
+    f2, g2 = ScenarioSet(copied, obj, scen, 0, PowerMean(8.0),
+                         RobustRows(copied, obj)).value_grad(x)
+    assert f1 == f2 and np.array_equal(g1, g2)
+
+
+def test_restricted_rejects_spots_outside_the_stack(stored):
+    data, _ = stored
+    stack = PhaseStack(data.dose_influence)
+    with pytest.raises(ValueError):
+        stack.restricted(np.array([0, data.n_spots]))
