@@ -19,10 +19,12 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from .core.config import data_file, output_data_dir, phantom_config_path
+from .core.errors import IpaoError
 from .core.provenance import source_fingerprint
 
 
@@ -33,6 +35,21 @@ class Stage:
     argv: list[str]
     inputs: list[Path] = field(default_factory=list)
     outputs: list[Path] = field(default_factory=list)
+    action: Callable[[], None] | None = None  # done in this process instead of ``ipao argv``
+
+
+#: Ablations on the spot data or the plans rather than on IPAO's controller (issue 15): each is
+#: a study run of IPRO and IPAO of its own, on the same scenarios, in
+#: ``<results>/ablations/<phantom>-<suffix>/``. ``motion``: the phantom regenerated with its
+#: breathing motion scaled (interplay strength); ``config``: one setting of the experiment
+#: configuration changed (written to ``<results>/ablations/configs/<name>.toml``), the spot
+#: file shared through a hard link so that its plans are its own.
+DATA_ABLATIONS: dict[str, dict] = {
+    "motion-0.5": {"motion": 0.5},
+    "motion-1.5": {"motion": 1.5},
+    "filtering-off": {"config": ("filtering", "enabled", "false")},
+    "objective-sum": {"config": (None, "objective_normalization", '"sum"')},
+}
 
 
 def _file_fingerprint(p: Path) -> str:
@@ -56,9 +73,11 @@ def fingerprint(stage: Stage, source: str) -> str:
 
 
 def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, results: Path,
-                ablations: list[str] | None = None, ablation_scenarios: int = 200) -> list[Stage]:
+                ablations: list[str] | None = None, ablation_scenarios: int = 200,
+                data_ablations: list[str] | None = None) -> list[Stage]:
     """The study's stages (generate, optimize, evaluate, report), and with ``ablations`` (names
-    in data/ablations.toml) the IPAO ablation runs on the first ``ablation_scenarios`` scenarios.
+    in data/ablations.toml) the IPAO ablation runs on the first ``ablation_scenarios`` scenarios;
+    ``data_ablations`` (names in :data:`DATA_ABLATIONS`) add runs on changed spot data or plans.
     """
     exp = data_file("experiment.toml")
     stages: list[Stage] = []
@@ -82,6 +101,9 @@ def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, resu
                             [h5, exp], [results / ph]))
         stages.extend(_ablation_stages(ph, h5, exp, workers, results, ablations or [],
                                        20 if quick else ablation_scenarios))
+        stages.extend(_data_ablation_stages(ph, h5, exp, workers, data, results,
+                                            data_ablations or [],
+                                            20 if quick else ablation_scenarios))
     stages.append(Stage("report", "report", ["report", str(results), "--spot-dir", str(data)],
                         [results / ph for ph in phantoms], [results]))
     return stages
@@ -112,6 +134,87 @@ def _ablation_stages(ph: str, h5: Path, exp: Path, workers: int, results: Path, 
     return stages
 
 
+def _data_ablation_stages(ph: str, h5: Path, exp: Path, workers: int, data: Path, results: Path,
+                          names: list[str], n_scenarios: int) -> list[Stage]:
+    """Per name of :data:`DATA_ABLATIONS`: make the spot file, optimize all plans, and evaluate
+    IPRO and IPAO (study predictor) on the first ``n_scenarios`` scenarios."""
+    stages = []
+    for name in names:
+        spec = DATA_ABLATIONS[name]
+        cfg_in = exp
+        if "motion" in spec:
+            f = spec["motion"]
+            folder = f"{ph}-m{f:g}"
+            target = data / f"{folder}.h5"
+            stages.append(Stage(f"generate {folder}", "generate",
+                                ["generate", "--phantom", ph, "--motion-scale", f"{f:g}", "--out",
+                                 str(data), "--figures", str(results / "ablations"), "--quiet"],
+                                [phantom_config_path(ph), data_file("beam_model.toml")], [target]))
+        else:
+            folder = f"{ph}-{name}"
+            target = data / f"{folder}.h5"
+            cfg_in = results / "ablations" / "configs" / f"{name}.toml"
+            stages.append(Stage(f"prepare {folder}", "prepare", [f"(link {h5.name}, write "
+                                                                  f"{cfg_in.name})"],
+                                [h5, exp], [target, cfg_in],
+                                action=_prepare_config_variant(h5, target, exp, cfg_in,
+                                                               spec["config"])))
+        out = results / "ablations" / folder
+        stages.append(Stage(f"optimize {folder}", "optimize",
+                            ["optimize", str(target), "--method", "all", "--budget", "study",
+                             "--config", str(cfg_in), "--no-progress"], [target, cfg_in], [target]))
+        stages.append(Stage(f"ablation {folder}", "evaluate",
+                            ["evaluate", str(target), "--methods", "ipro,ipao", "--predictor",
+                             "study", "--scenarios", str(n_scenarios), "--config", str(cfg_in),
+                             "--workers", str(workers), "--out", str(out), "--force"],
+                            [target, cfg_in], [out]))
+    return stages
+
+
+def _prepare_config_variant(h5: Path, target: Path, exp: Path, cfg_out: Path,
+                            change: tuple[str | None, str, str]) -> Callable[[], None]:
+    """The action of a configuration ablation: ``target`` a hard link of ``h5`` (the same
+    bytes, its own plans directory) and ``cfg_out`` the experiment TOML with one value changed."""
+    def run() -> None:
+        from .core.atomic import atomic_output
+        from .core.config import load_experiment_config
+        text = set_toml_value(exp.read_text(), *change)
+        cfg_out.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_output(cfg_out) as fh:
+            fh.write(text)
+        load_experiment_config(cfg_out)  # the changed file must still be a valid configuration
+        if target.exists() and not os.path.samefile(target, h5):
+            target.unlink()  # a link to an older version of the spot file
+        if not target.exists():
+            os.link(h5, target)
+    return run
+
+
+def set_toml_value(text: str, table: str | None, key: str, value: str) -> str:
+    """``text`` (a TOML document) with ``key = value`` in ``[table]`` (``None``: the top level).
+
+    Only the value is replaced, so comments and layout stay. Raises ``ValueError`` unless the
+    key occurs exactly once in that table."""
+    lines = text.splitlines(keepends=True)
+    current: str | None = None
+    hits = []
+    for i, line in enumerate(lines):
+        head = re.match(r"\s*\[+\s*([^\]]+?)\s*\]+", line)
+        if head:
+            current = head.group(1)
+            continue
+        if current == table and re.match(rf"\s*{re.escape(key)}\s*=", line):
+            hits.append(i)
+    if len(hits) != 1:
+        raise ValueError(f"{key!r} occurs {len(hits)} times in table {table or 'top level'!r}")
+    i = hits[0]
+    m = re.match(rf"(\s*{re.escape(key)}\s*=\s*)(\"[^\"]*\"|[^#\s]+)(.*)", lines[i], re.S)
+    if m is None:
+        raise ValueError(f"cannot parse the value of {key!r}")
+    lines[i] = m.group(1) + value + m.group(3)
+    return "".join(lines)
+
+
 # ---- progress --------------------------------------------------------------------------------
 
 _BAR = re.compile(r"(\d+)/(\d+) \[")
@@ -139,8 +242,10 @@ def expected_seconds(results: Path, stages: list[Stage], probe_gbs: float) -> di
     except (OSError, ValueError):
         return {}
     scale = float(info.get("speed_probe_gbs", probe_gbs)) / probe_gbs
+    # a record may hold stages run by hand (no time, or another status): they give no estimate
     past = {r["stage"]: float(r["seconds"]) for r in info.get("stages", [])
-            if r.get("status") == "ran"}
+            if isinstance(r, dict) and r.get("status") == "ran"
+            and isinstance(r.get("seconds"), int | float)}
     return {st.name: past[st.name] * scale for st in stages if st.name in past}
 
 
@@ -229,6 +334,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ablation-scenarios", type=int, default=200,
                     help="scenarios of each ablation run (the first N of the evaluation seed's; "
                          "the study itself always uses the configured 500)")
+    ap.add_argument("--data-ablations", default="",
+                    help="comma-separated ablations on the spot data or plans ("
+                         + ", ".join(DATA_ABLATIONS) + "; 'all' for every one; default none)")
     ap.add_argument("--force", action="store_true", help="re-run every stage")
     ap.add_argument("--data", type=Path, default=None,
                     help="where spot-data files go (default: $IPAO_DATA or ./data)")
@@ -246,9 +354,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: unknown ablation(s) {', '.join(unknown)} (known: {', '.join(known)})",
               file=sys.stderr)
         return 2
+    data_names = (list(DATA_ABLATIONS) if args.data_ablations == "all"
+                  else [n for n in args.data_ablations.split(",") if n])
+    unknown = [n for n in data_names if n not in DATA_ABLATIONS]
+    if unknown:
+        print(f"error: unknown data ablation(s) {', '.join(unknown)} "
+              f"(known: {', '.join(DATA_ABLATIONS)})", file=sys.stderr)
+        return 2
     stages = plan_stages(phantoms, args.quick, args.workers,
                          (args.data or output_data_dir()).resolve(), results.resolve(), names,
-                         args.ablation_scenarios)
+                         args.ablation_scenarios, data_names)
     stamps.mkdir(parents=True, exist_ok=True)
     source = source_fingerprint()
     timings: list[tuple[str, str, float]] = []
@@ -275,9 +390,18 @@ def main(argv: list[str] | None = None) -> int:
             continue
         eta = (f" (expected {_fmt_s(expected[st.name])}; whole run done in about "
                f"{_fmt_s(expected[st.name] + rest)})" if st.name in expected else "")
-        print(f"== {label}: ipao {' '.join(st.argv)}{eta}", flush=True)
+        what = " ".join(st.argv) if st.action is not None else "ipao " + " ".join(st.argv)
+        print(f"== {label}: {what}{eta}", flush=True)
         t0 = time.perf_counter()
-        rc = run_stage(ipao + st.argv, label, expected.get(st.name), rest, tty)
+        if st.action is not None:
+            try:
+                st.action()
+                rc = 0
+            except (OSError, ValueError, IpaoError) as exc:
+                print(f"error: {st.name}: {exc}", file=sys.stderr)
+                rc = 2
+        else:
+            rc = run_stage(ipao + st.argv, label, expected.get(st.name), rest, tty)
         dt = time.perf_counter() - t0
         if rc != 0:
             print(f"== {st.name} failed (exit {rc}) after {dt:.1f} s", file=sys.stderr)
@@ -300,7 +424,8 @@ def main(argv: list[str] | None = None) -> int:
             "total_seconds": round(total, 1), "peak_memory_mb_children": peak_memory_mb(children=True),
             "speed_probe_gbs": round(probe, 2)}
     # an ablation run keeps its own record, so the study's record stays that of the study
-    record = results / "ablations" / "run_info.json" if names else results / "run_info.json"
+    record = (results / "ablations" / "run_info.json" if names or data_names
+              else results / "run_info.json")
     record.parent.mkdir(parents=True, exist_ok=True)
     with atomic_output(record) as fh:
         fh.write(json.dumps(info, indent=1))

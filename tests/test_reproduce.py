@@ -85,3 +85,64 @@ def test_progress_relay_prints_lines_not_carriage_returns(capsys):
     assert lines and all(ln.strip().startswith("[stage 3/7] evaluate P1 (study)") for ln in lines)
     assert any("/12 scenarios" in ln and "ETA" in ln for ln in lines)
     assert "something the user must see" in err
+
+
+def test_set_toml_value_changes_one_value_and_keeps_the_rest():
+    import pytest
+
+    from ipao.reproduce import set_toml_value
+    text = ('objective_normalization = "mean"   # or sum\n[filtering]\nenabled = true  # on\n'
+            'threshold_mu = 0.02\n[other]\nenabled = false\n')
+    out = set_toml_value(text, "filtering", "enabled", "false")
+    assert out == text.replace("enabled = true  # on", "enabled = false  # on")
+    out = set_toml_value(text, None, "objective_normalization", '"sum"')
+    assert out.splitlines()[0] == 'objective_normalization = "sum"   # or sum'
+    with pytest.raises(ValueError):
+        set_toml_value(text, "filtering", "checkpoints", "[10]")
+
+
+def test_data_ablations_run_ipro_and_ipao_on_their_own_spot_data(tmp_path):
+    """--data-ablations: the configuration variant shares the spot file (hard link) with a
+    changed setting and its own plans; the motion variant is a regenerated phantom; both give
+    rows of the ablation table with IPRO of their own data as the reference."""
+    import os
+
+    from ipao.core.config import load_experiment_config
+    from ipao.core.store import read_plan
+    data, res = tmp_path / "data", tmp_path / "results"
+    data.mkdir()
+    cmd = [sys.executable, "-m", "ipao.reproduce", "--quick", "--workers", "1",
+           "--data", str(data), "--results", str(res),
+           "--data-ablations", "filtering-off,motion-1.5"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert os.path.samefile(data / "tiny.h5", data / "tiny-filtering-off.h5")
+    cfg = load_experiment_config(res / "ablations" / "configs" / "filtering-off.toml")
+    assert cfg.filtering.enabled is False
+    on = read_plan(data / "tiny.h5", "4dro")
+    off = read_plan(data / "tiny-filtering-off.h5", "4dro")
+    assert on.spots is not None and off.spots is None
+    abl = pd.read_csv(res / "ablations.csv")
+    rows = abl.set_index("phantom")
+    for folder in ("tiny-filtering-off", "tiny-m1.5"):
+        assert (res / "ablations" / folder / "scenarios_study.csv").exists()
+        assert folder in rows.index and np_isfinite(rows.loc[folder, "d98_iqr_rel_ipro"])
+    bad = subprocess.run(cmd[:-1] + ["motion-9"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "unknown data ablation" in bad.stderr
+
+
+def np_isfinite(v) -> bool:
+    import numpy as np
+    return bool(np.all(np.isfinite(np.asarray(v, dtype=float))))
+
+
+def test_expected_time_ignores_stages_recorded_without_a_time(tmp_path):
+    import json
+
+    from ipao.reproduce import Stage, expected_seconds
+    (tmp_path / "run_info.json").write_text(json.dumps({"speed_probe_gbs": 10.0, "stages": [
+        {"stage": "a", "status": "ran", "seconds": 100.0},
+        {"stage": "b", "status": "ran", "seconds": None},
+        {"stage": "c", "status": "ran with one worker by hand", "seconds": 5.0}]}))
+    got = expected_seconds(tmp_path, [Stage(n, "x", []) for n in "abc"], 10.0)
+    assert got == {"a": 100.0}

@@ -32,6 +32,7 @@ class Match:
     value: float
     target: float
     tolerance: float | None  # allowed relative error; None: shown, not checked here
+    note: str = "checked after 4DRO's spot filtering (ipao optimize)"  # why, when not checked
 
     @property
     def rel_error(self) -> float:
@@ -66,8 +67,7 @@ class GenerateReport:
         lines = [f"phantom {self.name}: {self.n_rows} voxel rows, {self.n_spots} spots in "
                  f"{self.n_layers} energy layers, fields {list(self.field_angles_deg)} deg"]
         for m in self.matches:
-            allowed = ("checked after 4DRO's spot filtering (ipao optimize)" if m.tolerance is None
-                       else f"allowed +-{100 * m.tolerance:.0f}%")
+            allowed = m.note if m.tolerance is None else f"allowed +-{100 * m.tolerance:.0f}%"
             lines.append(f"  {m.name:<18} {m.value:10.3f}  target {m.target:10.3f}  "
                          f"error {100 * m.rel_error:+6.2f}% ({allowed})"
                          f"{'' if m.ok else '  OUT OF TOLERANCE'}")
@@ -98,7 +98,12 @@ def matching_numbers(phantom: Phantom, plan: PlanGeometry, cfg: PhantomConfig,
     """CTV volume (end-inhale), motion measure and spot count against the patient table (the
     motion target times ``motion_factor`` for a motion-scaled phantom)."""
     p = cfg.patient
-    return [Match("CTV volume (cm3)", phantom.ctv_volume_cm3(0), p.ctv_volume_cm3, 0.02),
+    # a motion-scaled phantom keeps the calibrated tumour, which deforms with the lung: its
+    # end-inhale volume follows the scaled motion and is shown, not held to the table
+    ctv_tol, ctv_note = (0.02, "") if motion_factor == 1.0 else (
+        None, "motion-scaled: the tumour deforms with the scaled lung motion; not matched")
+    return [Match("CTV volume (cm3)", phantom.ctv_volume_cm3(0), p.ctv_volume_cm3, ctv_tol,
+                  ctv_note),
             Match("motion (cm)", phantom.motion_measure_cm(), p.motion_cm * motion_factor, 0.05),
             # the table counts the filtered plan (docs/method.md §2.1): the grid is larger on
             # purpose, and only the filtered count is compared with the table
