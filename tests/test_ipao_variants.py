@@ -182,3 +182,26 @@ def test_misprediction_dose_is_zero_without_motion_and_two_for_disjoint_phases()
                                         shape=(10 * n, n)) for s in range(10)]
     t = misprediction_dose(data, every=1)
     assert np.allclose(t[["p25", "median", "p75"]].to_numpy(), 2.0)
+
+
+def test_robust_layer_without_motion_is_the_point_prediction():
+    """Where every phase has the same dose, a layer one phase early or late gives the same
+    dose, so the robust next layer equals the study's point prediction (to solver tolerance)."""
+    data, stack, objset, w, cover = _setup(static=True)
+    scen = CycleSampler(data.mean_period_s, data.sd_period_s, CFG.breathing, 7, "x").scenario(1, cover)
+    base = dataclasses.replace(experiment_ipao_settings(CFG, Predictor("study", data.mean_period_s)),
+                               max_iter=None, rtol=1e-15)
+    ref = _run(data, stack, objset, w, scen, base)
+    got = _run(data, stack, objset, w, scen, dataclasses.replace(base, phase_spread=0.2))
+    assert got.layers["objective"] == pytest.approx(ref.layers["objective"], rel=1e-9)
+    np.testing.assert_allclose(got.dose, ref.dose, rtol=1e-6, atol=1e-12)
+
+
+def test_a_very_strong_trust_region_delivers_the_plan():
+    data, stack, objset, w, cover = _setup()
+    scen = CycleSampler(data.mean_period_s, data.sd_period_s, CFG.breathing, 11, "x").scenario(2, cover)
+    base = experiment_ipao_settings(CFG, Predictor("study", data.mean_period_s))
+    free = _run(data, stack, objset, w, scen, base)
+    held = _run(data, stack, objset, w, scen, dataclasses.replace(base, trust_weight=1e6))
+    assert np.abs(held.weights - w).max() < 1e-2 * w.max()
+    assert held.layers["weight_change"].max() < 1e-2 * free.layers["weight_change"].mean()

@@ -134,3 +134,47 @@ def test_layer_optimum_matches_clarabel_on_tiny(tiny_planned):
     ref = solve_layer(obj, const, stack, sl, ph, x0, LOWER, method="clarabel")
     res = solve_layer(obj, const, stack, sl, ph, x0, LOWER, method="newton", rtol=1e-13)
     assert abs(res.objective - ref.objective) <= 1e-6 * ref.objective
+
+
+# ---- the robust-layer and trust-region ablations (issue 15) -----------------------------------
+
+@pytest.mark.parametrize("spread, kappa", [(0.15, 0.0), (0.0, 1.0), (0.2, 3.0)])
+def test_robust_and_trust_region_layer_match_clarabel(small, spread, kappa):
+    from ipao.optimize.reference import solve_layer_sum_exact
+    obj, const, stack, sl, ph, x0 = small
+    res = solve_layer(obj, const, stack, sl, ph, x0, LOWER, rtol=1e-13,
+                      phase_spread=spread, trust_weight=kappa)
+    assign = [(1 - 2 * spread, ph), (spread, (ph - 1) % 10), (spread, (ph + 1) % 10)]
+    rho = 0.0
+    if kappa > 0:
+        # the same unitless kappa: hbar is the mean Hessian diagonal of the expected objective
+        from ipao.optimize.problem import LayerProblemSum
+        parts = [(w, LayerProblem(obj, const, stack, sl, p)) for w, p in assign]
+        rho = kappa * float(np.mean(np.diag(LayerProblemSum(parts).hessian(np.maximum(x0, LOWER)))))
+    x_ref, f_ref = solve_layer_sum_exact(obj, const, stack, sl, assign, LOWER, x0, rho)
+    assert np.all(res.x >= LOWER)
+    assert abs(res.objective - f_ref) <= 1e-6 * f_ref
+    # the expected objective is the weighted sum of the point problems (formula check)
+    point = [LayerProblem(obj, const, stack, sl, p).value(res.x) for _, p in assign]
+    prox = 0.5 * rho * float((res.x - x0) @ (res.x - x0))
+    assert res.objective == pytest.approx(sum(w * v for (w, _), v in zip(assign, point)) + prox,
+                                          rel=1e-12)
+
+
+def test_trust_region_keeps_the_layer_near_its_plan(small):
+    obj, const, stack, sl, ph, x0 = small
+    x0 = np.maximum(x0, LOWER)
+    moves = [np.abs(solve_layer(obj, const, stack, sl, ph, x0, LOWER, rtol=1e-13,
+                                trust_weight=k).x - x0).sum() for k in (0.0, 1.0, 100.0)]
+    assert moves[0] > moves[1] > moves[2] and moves[2] < 0.05 * moves[0]
+
+
+def test_zero_spread_and_trust_are_the_point_problem_bit_for_bit(small):
+    obj, const, stack, sl, ph, x0 = small
+    a = solve_layer(obj, const, stack, sl, ph, x0, LOWER)
+    b = solve_layer(obj, const, stack, sl, ph, x0, LOWER, phase_spread=0.0, trust_weight=0.0)
+    assert np.array_equal(a.x, b.x) and a.objective == b.objective
+    with pytest.raises(IpaoError):
+        solve_layer(obj, const, stack, sl, ph, x0, LOWER, phase_spread=0.6)
+    with pytest.raises(IpaoError):
+        solve_layer(obj, const, stack, sl, ph, x0, LOWER, method="clarabel", trust_weight=1.0)

@@ -522,6 +522,12 @@ class IpaoVariant:
     first_layer: str = field(default="planned", metadata=check(choices=("planned", "reoptimized")))
     layer_iterations: int = field(default=-1, metadata=check(
         -1, 1000, doc="iterations per re-optimization; -1 = the budget's, 0 = to tolerance"))
+    layer_phase_spread: float = field(default=0.0, metadata=check(
+        0.0, 0.49, doc="robust next layer: probability q of the layer falling one phase early, "
+                       "and q of one phase late; 0 = the point prediction"))
+    trust_region: float = field(default=0.0, metadata=check(
+        0.0, 1e6, doc="unitless weight kappa of a proximal trust region around the layer's "
+                      "weights before the re-optimization; 0 = none"))
 
 
 def load_ablations(path: str | Path | None = None) -> dict[str, IpaoVariant]:

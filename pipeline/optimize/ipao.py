@@ -65,6 +65,13 @@ class IpaoSettings:
         every other layer (to measure what the planned first layer costs).
     incremental : bool
         Update the predicted rest dose instead of recomputing it (the same result, faster).
+    phase_spread : float
+        Robust next layer: the layer's objective is the expectation over its spots falling in
+        the predicted phase (1 - 2q) or one phase earlier or later (q each); 0 = the study's
+        point prediction (:func:`ipao.optimize.layer.solve_layer`).
+    trust_weight : float
+        Trust region around the layer's weights before the re-optimization (unitless kappa of
+        :func:`ipao.optimize.layer.solve_layer`); 0 = none (the study's).
     """
 
     solver: str = "newton"
@@ -77,6 +84,8 @@ class IpaoSettings:
     phase_occupancy: np.ndarray | None = None
     first_layer: str = "planned"
     incremental: bool = True
+    phase_spread: float = 0.0
+    trust_weight: float = 0.0
     record_problems: bool = False
     problems: list = field(default_factory=list)
 
@@ -92,8 +101,10 @@ class IpaoSettings:
 
     @property
     def study_controller(self) -> bool:
-        """The study's controller: next layer only, rest dose in the predicted phases."""
-        return self.horizon == "layer" and self.rest_dose == "predicted"
+        """The study's controller: next layer only, rest dose in the predicted phases, the
+        point prediction, no trust region."""
+        return (self.horizon == "layer" and self.rest_dose == "predicted"
+                and self.phase_spread == 0.0 and self.trust_weight == 0.0)
 
 
 def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
@@ -228,7 +239,9 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
             t0 = time.perf_counter()
             res = solve_layer(objset, constant, stack, g[plan_idx], s_pred[:plan_idx.size], x[plan_idx],
                               settings.lower, method=settings.solver, max_iter=settings.max_iter,
-                              rtol=settings.rtol, layer_in_constant=layer_in_constant)
+                              rtol=settings.rtol, layer_in_constant=layer_in_constant,
+                              phase_spread=settings.phase_spread,
+                              trust_weight=settings.trust_weight)
             wall = time.perf_counter() - t0
             if layer_in_constant:
                 # the layer leaves the prediction: it is delivered next
@@ -351,7 +364,9 @@ def variant_settings(settings: IpaoSettings, variant, cfg: ExperimentConfig,
                  if variant.rest_dose == "occupancy" else None)
     return dataclasses.replace(settings, max_iter=max_iter, horizon=variant.horizon,
                                rest_dose=variant.rest_dose, phase_occupancy=occupancy,
-                               first_layer=variant.first_layer)
+                               first_layer=variant.first_layer,
+                               phase_spread=variant.layer_phase_spread,
+                               trust_weight=variant.trust_region)
 
 
 def experiment_ipao_settings(cfg: ExperimentConfig, predictor: Predictor, solver: str = "newton",

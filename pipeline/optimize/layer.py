@@ -30,8 +30,9 @@ import numpy as np
 
 from ..core.errors import IpaoError
 from ..dose.products import PhaseStack
+from ..model.motion import N_PHASES
 from .objectives import ObjectiveSet
-from .problem import LayerProblem
+from .problem import LayerProblem, LayerProblemSum, ProximalTerm
 from .solvers import lbfgsb, projected_newton
 
 LAYER_METHODS = ("newton", "lbfgs", "clarabel")
@@ -71,7 +72,8 @@ class LayerResult:
 def solve_layer(objset: ObjectiveSet, constant_dose: np.ndarray, stack: PhaseStack,
                 layer_spots: np.ndarray, layer_phases: np.ndarray, x0: np.ndarray,
                 lower: float, method: str = "newton", max_iter: int | None = None,
-                rtol: float | None = 1e-10, layer_in_constant: bool = False) -> LayerResult:
+                rtol: float | None = 1e-10, layer_in_constant: bool = False,
+                phase_spread: float = 0.0, trust_weight: float = 0.0) -> LayerResult:
     """Minimise the objective over one layer's weights with the rest of the dose fixed.
 
     Parameters
@@ -97,12 +99,22 @@ def solve_layer(objset: ObjectiveSet, constant_dose: np.ndarray, stack: PhaseSta
     layer_in_constant : bool
         ``constant_dose`` includes the layer's own dose at ``x0`` (in ``layer_phases``); it is
         taken out on the layer's rows (from the layer's extracted columns).
+    phase_spread : float, in [0, 0.5)
+        Robust next layer (ablation): minimise the expected objective over the layer's spots
+        falling in their predicted phase (probability 1 - 2q) or, all together, one phase
+        earlier or later along the cycle (q each). 0: the point prediction (the study's).
+    trust_weight : float, >= 0
+        Trust region (ablation): add ``(kappa / 2) * hbar * ||x - x0||^2``, with ``hbar`` the
+        mean diagonal of the layer's Hessian at ``x0``, so that kappa is unitless (kappa = 1:
+        moving one spot by 1 MU costs about what its own dose term curves by). 0: none.
     """
     if method not in LAYER_METHODS:
         raise IpaoError(f"unknown layer solver '{method}' (known: {', '.join(LAYER_METHODS)})")
     t0 = time.perf_counter()
     rtol = 1e-10 if rtol is None else rtol
     x0 = np.asarray(x0, dtype=np.float64)
+    if method == "clarabel" and (phase_spread > 0.0 or trust_weight > 0.0):
+        raise IpaoError("the clarabel layer solver has no robust-layer or trust-region form")
     if method == "clarabel":
         from .reference import solve_layer_exact
         if layer_in_constant:
@@ -112,9 +124,38 @@ def solve_layer(objset: ObjectiveSet, constant_dose: np.ndarray, stack: PhaseSta
         return LayerResult(x, f, 0, time.perf_counter() - t0, "clarabel")
     prob = LayerProblem(objset, constant_dose, stack, layer_spots, layer_phases,
                         layer_in_constant=x0 if layer_in_constant else None)
+    if phase_spread > 0.0 or trust_weight > 0.0:
+        prob = _ablation_problem(prob, objset, constant_dose, stack, layer_spots, layer_phases,
+                                 x0, lower, phase_spread, trust_weight, layer_in_constant)
     if method == "newton":
         res = projected_newton(prob, x0, lower, max_iter=max_iter, rtol=rtol)
     else:
         res = lbfgsb(prob.value_grad, x0, lower, max_iter=max_iter or 10000, rtol=rtol)
     return LayerResult(res.x, res.fun, res.iterations, time.perf_counter() - t0, method,
                        prob.rows, prob.layer_dose0)
+
+
+def _ablation_problem(base: LayerProblem, objset: ObjectiveSet, constant_dose: np.ndarray,
+                      stack: PhaseStack, layer_spots: np.ndarray, layer_phases: np.ndarray,
+                      x0: np.ndarray, lower: float, phase_spread: float, trust_weight: float,
+                      layer_in_constant: bool) -> LayerProblemSum:
+    """The layer problem of the robust-layer and trust-region ablations (see :func:`solve_layer`)."""
+    if not 0.0 <= phase_spread < 0.5 or not trust_weight >= 0.0:
+        raise IpaoError(f"phase_spread must be in [0, 0.5) and trust_weight >= 0 (got "
+                        f"{phase_spread}, {trust_weight})")
+    if layer_in_constant:
+        raise IpaoError("the robust-layer and trust-region ablations need the constant dose "
+                        "without the layer (layer_in_constant=False)")
+    parts = [(1.0 - 2.0 * phase_spread, base)]
+    if phase_spread > 0.0:
+        ph = np.asarray(layer_phases, dtype=np.int64)
+        for shift in (-1, 1):
+            parts.append((phase_spread, LayerProblem(objset, constant_dose, stack, layer_spots,
+                                                     (ph + shift) % N_PHASES)))
+    if trust_weight > 0.0:
+        x_start = np.maximum(np.asarray(x0, dtype=np.float64), lower)
+        H = LayerProblemSum(parts).hessian(x_start)
+        hbar = float(np.mean(np.diag(H))) if H.size else 0.0
+        if hbar > 0.0:
+            parts.append((1.0, ProximalTerm(x0, trust_weight * hbar)))
+    return LayerProblemSum(parts)

@@ -746,3 +746,120 @@ class LayerProblem:
         f, _, gd = self.local.evaluate(da)
         h = self.local.hess_diag(da)
         return f, float(gd @ u), float(u @ (h * u))
+
+
+class ProximalTerm:
+    """``(weight / 2) ||x - center||^2``: a trust region around the layer's planned weights,
+    in the interface of :class:`LayerProblem` (its "dose" is the weight vector itself).
+
+    Parameters
+    ----------
+    center : (m,) float64
+        The weights the layer had before the re-optimization, MU.
+    weight : float
+        Curvature of the penalty, objective units per MU^2.
+    """
+
+    def __init__(self, center: np.ndarray, weight: float):
+        self.center = np.asarray(center, dtype=np.float64).copy()
+        self.weight = float(weight)
+        self.n = self.center.size
+        self.local = self  # the solvers call ``problem.local.evaluate``
+
+    def evaluate(self, d: np.ndarray, grad: bool = True):
+        r = d - self.center
+        f = 0.5 * self.weight * float(r @ r)
+        return f, np.array([f]), self.weight * r
+
+    def dose(self, x: np.ndarray) -> np.ndarray:
+        return np.array(x, dtype=np.float64)
+
+    def matvec(self, v: np.ndarray) -> np.ndarray:
+        return np.array(v, dtype=np.float64)
+
+    def rmatvec(self, r: np.ndarray) -> np.ndarray:
+        return np.array(r, dtype=np.float64)
+
+    def hessian(self, x: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        return self.weight * np.eye(self.n)
+
+    def line(self, d: np.ndarray, u: np.ndarray, alpha: float) -> tuple[float, float, float]:
+        r = d + alpha * u - self.center
+        return (0.5 * self.weight * float(r @ r), self.weight * float(u @ r),
+                self.weight * float(u @ u))
+
+    def value_grad(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        f, _, g = self.evaluate(self.dose(x))
+        return f, g
+
+
+class LayerProblemSum:
+    """``sum_j w_j f_j(x)`` over problems in the interface of :class:`LayerProblem`, for the
+    IPAO ablations (issue 15): the next layer robust to its spots falling one phase early or
+    late (one :class:`LayerProblem` per phase assignment), and a trust region around the
+    planned weights (:class:`ProximalTerm`). The chain rule stays in each part; the parts'
+    "doses" are concatenated.
+
+    Parameters
+    ----------
+    parts : list of (weight, problem)
+        Weights > 0; every problem over the same m weights.
+    """
+
+    def __init__(self, parts: list):
+        self.parts = [(float(w), p) for w, p in parts if w > 0.0]
+        if not self.parts:
+            raise ValueError("LayerProblemSum needs at least one part with weight > 0")
+        self.n = self.parts[0][1].n
+        if any(p.n != self.n for _, p in self.parts):
+            raise ValueError("every part of a LayerProblemSum must have the same weights")
+        self.rows = None
+        self.layer_dose0 = None
+        self.local = self
+        sizes = [p.matvec(np.zeros(self.n)).size for _, p in self.parts]
+        self._cuts = np.cumsum(sizes)[:-1]
+
+    def _split(self, d: np.ndarray) -> list[np.ndarray]:
+        return np.split(d, self._cuts) if len(self.parts) > 1 else [d]
+
+    def dose(self, x: np.ndarray) -> np.ndarray:
+        return np.concatenate([p.dose(x) for _, p in self.parts])
+
+    def matvec(self, v: np.ndarray) -> np.ndarray:
+        return np.concatenate([p.matvec(v) for _, p in self.parts])
+
+    def evaluate(self, d: np.ndarray, grad: bool = True):
+        f, terms, grads = 0.0, [], []
+        for (w, p), dj in zip(self.parts, self._split(d), strict=True):
+            fj, tj, gj = p.local.evaluate(dj)
+            f += w * fj
+            terms.append(w * np.atleast_1d(tj))
+            grads.append(w * gj)
+        return f, np.concatenate(terms), np.concatenate(grads)
+
+    def rmatvec(self, r: np.ndarray) -> np.ndarray:
+        out = np.zeros(self.n)
+        for (_, p), rj in zip(self.parts, self._split(r), strict=True):
+            out += p.rmatvec(rj)
+        return out
+
+    def hessian(self, x: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        d = self.dose(x) if d is None else d
+        H = np.zeros((self.n, self.n))
+        for (w, p), dj in zip(self.parts, self._split(d), strict=True):
+            H += w * p.hessian(x, dj)
+        return H
+
+    def line(self, d: np.ndarray, u: np.ndarray, alpha: float) -> tuple[float, float, float]:
+        f = s = c = 0.0
+        for (w, p), dj, uj in zip(self.parts, self._split(d), self._split(u), strict=True):
+            fj, sj, cj = p.line(dj, uj, alpha)
+            f, s, c = f + w * fj, s + w * sj, c + w * cj
+        return f, s, c
+
+    def value(self, x: np.ndarray) -> float:
+        return self.evaluate(self.dose(x))[0]
+
+    def value_grad(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        f, _, gd = self.evaluate(self.dose(x))
+        return f, self.rmatvec(gd)

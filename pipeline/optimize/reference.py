@@ -142,3 +142,37 @@ def solve_fourdro_exact(objset: ObjectiveSet, stack: PhaseStack, reference_phase
         scale = max(value_of(np.full(n, lower)), 1e-12)
     xv = np.maximum(_solve(build, value_of, scale), lower)
     return xv, value_of(xv)
+
+
+def solve_layer_sum_exact(objset: ObjectiveSet, constant_dose: np.ndarray, stack: PhaseStack,
+                          layer_spots: np.ndarray, assignments: list[tuple[float, np.ndarray]],
+                          lower: float, center: np.ndarray | None = None,
+                          proximal_weight: float = 0.0) -> tuple[np.ndarray, float]:
+    """Exact optimum of ``sum_j w_j F(c + P_j x) + (rho / 2) ||x - center||^2``, x >= l.
+
+    The reference for the robust-layer and trust-region ablations
+    (:func:`ipao.optimize.layer.solve_layer` with ``phase_spread`` / ``trust_weight``), on
+    the full dose vector (small problems only). ``assignments``: (w_j, phases_j) pairs.
+    """
+    spots = np.asarray(layer_spots, dtype=np.int64)
+    c = np.asarray(constant_dose, dtype=np.float64)
+    mats = [(float(w), _matrix(stack, spots, ph)) for w, ph in assignments if w > 0.0]
+    x_c = np.zeros(spots.size) if center is None else np.asarray(center, np.float64)
+    rho = float(proximal_weight)
+
+    def value_of(xv):
+        xv = np.maximum(xv, lower)
+        f = sum(w * objset.value(c + A @ xv) for w, A in mats)
+        return f + 0.5 * rho * float((xv - x_c) @ (xv - x_c))
+
+    def build(s):
+        x = cp.Variable(spots.size)
+        cons = [x >= lower]
+        total = sum(w * _terms_expr(objset, c + A @ x, cons) for w, A in mats)
+        if rho > 0.0:
+            total = total + 0.5 * rho * cp.sum_squares(x - x_c)
+        return total / s, cons, x
+
+    scale = max(value_of(np.full(spots.size, lower)), 1e-12)
+    xv = np.maximum(_solve(build, value_of, scale), lower)
+    return xv, value_of(xv)
