@@ -157,7 +157,7 @@ def test_robust_and_trust_region_layer_match_clarabel(small, spread, kappa):
     # the expected objective is the weighted sum of the point problems (formula check)
     point = [LayerProblem(obj, const, stack, sl, p).value(res.x) for _, p in assign]
     prox = 0.5 * rho * float((res.x - x0) @ (res.x - x0))
-    assert res.objective == pytest.approx(sum(w * v for (w, _), v in zip(assign, point)) + prox,
+    assert res.objective == pytest.approx(sum(w * v for (w, _), v in zip(assign, point, strict=True)) + prox,
                                           rel=1e-12)
 
 
