@@ -36,6 +36,7 @@ class Stage:
     inputs: list[Path] = field(default_factory=list)
     outputs: list[Path] = field(default_factory=list)
     action: Callable[[], None] | None = None  # done in this process instead of ``ipao argv``
+    always: bool = False  # run even when its fingerprint is unchanged (its inputs are folders)
 
 
 #: Ablations on the spot data or the plans rather than on IPAO's controller (issue 15): each is
@@ -74,10 +75,11 @@ def fingerprint(stage: Stage, source: str) -> str:
 
 def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, results: Path,
                 ablations: list[str] | None = None, ablation_scenarios: int = 200,
-                data_ablations: list[str] | None = None) -> list[Stage]:
+                data_ablations: list[str] | None = None, study: bool = True) -> list[Stage]:
     """The study's stages (generate, optimize, evaluate, report), and with ``ablations`` (names
     in data/ablations.toml) the IPAO ablation runs on the first ``ablation_scenarios`` scenarios;
     ``data_ablations`` (names in :data:`DATA_ABLATIONS`) add runs on changed spot data or plans.
+    ``study=False``: the ablations (and the report) only, on a study run that exists.
     """
     exp = data_file("experiment.toml")
     stages: list[Stage] = []
@@ -86,6 +88,13 @@ def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, resu
     for ph in phantoms:
         h5 = data / f"{ph}.h5"
         cfg = phantom_config_path(ph)
+        if not study:
+            stages.extend(_ablation_stages(ph, h5, exp, workers, results, ablations or [],
+                                           20 if quick else ablation_scenarios))
+            stages.extend(_data_ablation_stages(ph, h5, exp, workers, data, results,
+                                                data_ablations or [],
+                                                20 if quick else ablation_scenarios))
+            continue
         stages.append(Stage(f"generate {ph}", "generate",
                             ["generate", "--phantom", ph, "--out", str(data), "--figures", str(results),
                              "--quiet"],
@@ -104,8 +113,9 @@ def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, resu
         stages.extend(_data_ablation_stages(ph, h5, exp, workers, data, results,
                                             data_ablations or [],
                                             20 if quick else ablation_scenarios))
+    # after ablations alone the report must run: its input folders have no fingerprint
     stages.append(Stage("report", "report", ["report", str(results), "--spot-dir", str(data)],
-                        [results / ph for ph in phantoms], [results]))
+                        [results / ph for ph in phantoms], [results], always=not study))
     return stages
 
 
@@ -337,6 +347,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data-ablations", default="",
                     help="comma-separated ablations on the spot data or plans ("
                          + ", ".join(DATA_ABLATIONS) + "; 'all' for every one; default none)")
+    ap.add_argument("--ablations-only", action="store_true",
+                    help="run only the ablations (and the report) on the study run that exists "
+                         "in --data and --results, whatever code made it")
     ap.add_argument("--force", action="store_true", help="re-run every stage")
     ap.add_argument("--data", type=Path, default=None,
                     help="where spot-data files go (default: $IPAO_DATA or ./data)")
@@ -363,7 +376,18 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stages = plan_stages(phantoms, args.quick, args.workers,
                          (args.data or output_data_dir()).resolve(), results.resolve(), names,
-                         args.ablation_scenarios, data_names)
+                         args.ablation_scenarios, data_names, study=not args.ablations_only)
+    if args.ablations_only:
+        data_dir = (args.data or output_data_dir()).resolve()
+        missing = [data_dir / f"{ph}.h5" for ph in phantoms
+                   if not (data_dir / f"{ph}.h5").exists()]
+        if not names and not data_names:
+            print("error: --ablations-only needs --ablations or --data-ablations", file=sys.stderr)
+            return 2
+        if missing:
+            print(f"error: --ablations-only: no spot file {missing[0]} (run the study first)",
+                  file=sys.stderr)
+            return 2
     stamps.mkdir(parents=True, exist_ok=True)
     source = source_fingerprint()
     timings: list[tuple[str, str, float]] = []
@@ -383,7 +407,8 @@ def main(argv: list[str] | None = None) -> int:
         rest = sum(expected.get(s2.name, 0.0) for s2 in stages[k:])
         stamp = stamps / (hashlib.sha1(st.name.encode()).hexdigest()[:12] + ".json")
         fp = fingerprint(st, source)
-        if not args.force and stamp.exists() and json.loads(stamp.read_text()).get("fingerprint") == fp \
+        if not args.force and not st.always and stamp.exists() \
+                and json.loads(stamp.read_text()).get("fingerprint") == fp \
                 and all(p.exists() for p in st.outputs):
             timings.append((st.name, "skipped (inputs unchanged)", 0.0))
             print(f"== [stage {k}/{len(stages)}] {st.name}: up to date, skipped", flush=True)

@@ -129,6 +129,16 @@ def test_data_ablations_run_ipro_and_ipao_on_their_own_spot_data(tmp_path):
         assert folder in rows.index and np_isfinite(rows.loc[folder, "d98_iqr_rel_ipro"])
     bad = subprocess.run(cmd[:-1] + ["motion-9"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "unknown data ablation" in bad.stderr
+    # --ablations-only: the IPAO variants on the existing study, whose stages are not planned
+    only = [sys.executable, "-m", "ipao.reproduce", "--quick", "--workers", "1", "--data",
+            str(data), "--results", str(res), "--ablations-only", "--ablations", "oracle"]
+    r = subprocess.run(only, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "generate tiny:" not in r.stdout and "evaluate tiny (study)" not in r.stdout
+    assert (res / "ablations" / "tiny" / "scenarios_oracle.csv").exists()
+    assert "oracle" in set(pd.read_csv(res / "ablations.csv").variant)
+    r = subprocess.run(only[:-3] + ["--ablations-only"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "needs --ablations" in r.stderr
 
 
 def np_isfinite(v) -> bool:
