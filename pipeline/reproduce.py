@@ -452,6 +452,14 @@ def main(argv: list[str] | None = None) -> int:
     record = (results / "ablations" / "run_info.json" if names or data_names
               else results / "run_info.json")
     record.parent.mkdir(parents=True, exist_ok=True)
+    if record.parent.name == "ablations":
+        # ablations are often run phantom by phantom: the record keeps every run, in order
+        try:
+            old = json.loads(record.read_text())
+        except (OSError, ValueError):
+            old = {}
+        runs = old.get("runs", [old] if old.get("command") else []) if isinstance(old, dict) else []
+        info = {"runs": [*runs, info]}
     with atomic_output(record) as fh:
         fh.write(json.dumps(info, indent=1))
     print(f"\ntables and figures: {results}/ (figures in {results}/figures/); run record {record}")

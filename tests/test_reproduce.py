@@ -137,6 +137,9 @@ def test_data_ablations_run_ipro_and_ipao_on_their_own_spot_data(tmp_path):
     assert "generate tiny:" not in r.stdout and "evaluate tiny (study)" not in r.stdout
     assert (res / "ablations" / "tiny" / "scenarios_oracle.csv").exists()
     assert "oracle" in set(pd.read_csv(res / "ablations.csv").variant)
+    import json
+    runs = json.loads((res / "ablations" / "run_info.json").read_text())["runs"]
+    assert len(runs) == 2 and "--ablations-only" in runs[1]["command"]  # both runs recorded
     r = subprocess.run(only[:-3] + ["--ablations-only"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "needs --ablations" in r.stderr
 
