@@ -33,7 +33,7 @@ def evaluate(
                                   help="Number of sampled breathing scenarios (default: experiment config, 500)."),
     workers: int = typer.Option(2, "--workers", "-j", help="Local worker processes (1 = in this process)."),
     predictor: str = typer.Option("study", "--predictor",
-                                  help="IPAO phase predictor: study, oracle or adaptive-period."),
+                                  help="IPAO phase predictor: study, oracle, adaptive-period or adaptive."),
     out: Path = typer.Option(None, "--out", "-o", help="Results directory (default: results/<phantom>)."),
     config: Path = typer.Option(None, "--config", help="Experiment configuration TOML (default: experiment.toml of --data, else the packaged one)."),
     solver: str = typer.Option("newton", "--solver", help="IPAO layer solver: newton, lbfgs or clarabel."),
@@ -49,6 +49,17 @@ def evaluate(
                                       "files are named after it."),
     ablations: Path = typer.Option(None, "--ablations",
                                    help="Ablation file (default: ablations.toml of --data, else the packaged one)."),
+    motion: str = typer.Option("study", "--motion",
+                               help="Breathing model: study, irregular ([motion.irregular]) or recorded "
+                                    "(--motion-trace)."),
+    motion_trace: Path = typer.Option(None, "--motion-trace",
+                                      help="Recorded breathing trace, CSV with time_s, amplitude [, field]."),
+    timing: str = typer.Option("nominal", "--timing",
+                               help="Delivery-time model: nominal (the study) or uncertain "
+                                    "([timing_uncertainty])."),
+    ipao_timing: str = typer.Option("nominal", "--ipao-timing",
+                                    help="With --timing uncertain: IPAO plans with the nominal model "
+                                         "(nominal) or re-times from the true start of each layer (retime)."),
 ) -> None:
     """Replay the nominal and N sampled breathing scenarios for every plan, and run IPAO.
 
@@ -58,7 +69,7 @@ def evaluate(
     from ipao.core.atomic import check_output_path
     from ipao.core.store import read_spot_data
     from ipao.evaluate.executors import make_executor
-    from ipao.evaluate.runner import evaluate_file, scenarios_per_second
+    from ipao.evaluate.runner import evaluate_file, model_suffix, scenarios_per_second
 
     # a method named twice is evaluated once (its rows would otherwise count twice in report)
     names = tuple(dict.fromkeys(m.strip().lower() for m in methods.split(",") if m.strip()))
@@ -81,8 +92,10 @@ def evaluate(
         out = Path("results") / meta.name
     if out.exists() and not out.is_dir():
         raise IpaoError(f"{out}: --out must be a directory")
-    for name in (f"scenarios_{predictor}.csv", f"dvh_{predictor}.h5", f"layers_{predictor}.csv",
-                 f"timings_{predictor}.csv", "cycles.csv"):
+    motion, timing, ipao_timing = motion.strip().lower(), timing.strip().lower(), ipao_timing.strip().lower()
+    tag = predictor + model_suffix(motion, timing, ipao_timing)
+    for name in (f"scenarios_{tag}.csv", f"dvh_{tag}.h5", f"layers_{tag}.csv",
+                 f"timings_{tag}.csv", f"cycles{model_suffix(motion)}.csv"):
         check_output_path(out / name, inputs=[spot_file, config])
     try:
         executor = make_executor(workers, scheduler, dask_local)
@@ -91,7 +104,8 @@ def evaluate(
     try:
         summary = evaluate_file(spot_file, out, names, scenarios, predictor, config, executor,
                                 force=force, progress=not quiet, ipao_solver=solver, ipao_budget=budget,
-                                ablation=ablation, ablations_file=ablations)
+                                ablation=ablation, ablations_file=ablations, motion=motion,
+                                timing=timing, ipao_clock=ipao_timing, motion_trace=motion_trace)
     finally:
         executor.close()
     rate = scenarios_per_second(summary)

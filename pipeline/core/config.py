@@ -240,8 +240,17 @@ def read_toml(path: str | Path) -> dict:
 
 
 def config_hash(obj: Any) -> str:
-    """Stable short hash (sha256, 16 hex digits) of a configuration object."""
-    text = json.dumps(dataclasses.asdict(obj), sort_keys=True, default=str)
+    """Stable short hash (sha256, 16 hex digits) of a configuration object.
+
+    Fields an object lists in ``UNHASHED`` are left out: the beyond-the-study models of the
+    experiment configuration (``[timing_uncertainty]``, ``[motion]``) do not change plans or the
+    study's evaluation, so files made before they existed keep their hash; an evaluation that
+    uses them records their parameters in its own manifest instead.
+    """
+    table = dataclasses.asdict(obj)
+    for name in getattr(obj, "UNHASHED", ()):
+        table.pop(name, None)
+    text = json.dumps(table, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -380,6 +389,83 @@ class Filtering:
 
 
 @dataclass(frozen=True)
+class TimingUncertainty:
+    """Delivery-time uncertainty beyond the study (docs/method.md §5.1; ``ipao evaluate
+    --timing uncertain``).
+
+    The true energy-switch time after every energy layer is drawn from a normal around the
+    nominal ``[timing] energy_switch_ms`` with sd ``energy_switch_sd_ms``, truncated to the mean
+    +- ``energy_switch_truncation_sd`` sd (the truncated interval must stay above 0). The dose
+    rate alpha is multiplied by a factor drawn from a normal(1, ``dose_rate_sd``) truncated to
+    1 +- ``dose_rate_truncation_sd`` sd, one factor per energy layer or per spot
+    (``dose_rate_per``). The draws of scenario i come from their own stream (``seed``, the
+    phantom's name, i), independent of the breathing.
+    """
+
+    energy_switch_sd_ms: float = field(default=100.0, metadata=check(0.0, 60000.0))
+    energy_switch_truncation_sd: float = field(default=3.0, metadata=check(0.0, 10.0, lo_open=True))
+    dose_rate_sd: float = field(default=0.05, metadata=check(0.0, 1.0))
+    dose_rate_truncation_sd: float = field(default=3.0, metadata=check(0.0, 10.0, lo_open=True))
+    dose_rate_per: str = field(default="layer", metadata=check(choices=("layer", "spot")))
+    seed: int = field(default=20240504, metadata=check(0, 2**63 - 1))
+
+    def validate(self) -> str | None:
+        if self.dose_rate_truncation_sd * self.dose_rate_sd >= 1.0:
+            return ("dose_rate_sd: 1 - dose_rate_truncation_sd * dose_rate_sd must be > 0 "
+                    "(a dose rate factor must stay positive)")
+        return None
+
+
+@dataclass(frozen=True)
+class IrregularMotion:
+    """The ``irregular`` breathing model (docs/method.md §3.7; ``ipao evaluate --motion
+    irregular``).
+
+    Cycles as in the study (same stream, same tau and n), but the amplitude A ~ normal(
+    ``amplitude_mean``, ``amplitude_sd``) truncated at +- ``amplitude_truncation_sd`` sd (the
+    default reaches A = 1.3, beyond the 4DCT's end-inhale); every field drifts linearly, its
+    rate ~ normal(0, ``drift_cm_per_min``) truncated at +- 2 sd, in amplitude units
+    (``motion_cm`` of motion = 1; 0 takes the phantom's patient-table motion); after any cycle,
+    with probability ``pause_probability``, an end-exhale pause of uniform length between
+    ``pause_min_s`` and ``pause_max_s``. Drift and pauses have their own streams (``seed``).
+    """
+
+    amplitude_mean: float = field(default=1.0, metadata=check(0.0, 10.0, lo_open=True))
+    amplitude_sd: float = field(default=0.15, metadata=check(0.0, 1.0))
+    amplitude_truncation_sd: float = field(default=2.0, metadata=check(0.0, 10.0, lo_open=True))
+    drift_cm_per_min: float = field(default=0.1, metadata=check(0.0, 10.0))
+    motion_cm: float = field(default=0.0, metadata=check(0.0, 10.0))
+    pause_probability: float = field(default=0.05, metadata=check(0.0, 1.0))
+    pause_min_s: float = field(default=2.0, metadata=check(0.0, 60.0))
+    pause_max_s: float = field(default=5.0, metadata=check(0.0, 60.0))
+    seed: int = field(default=20240505, metadata=check(0, 2**63 - 1))
+
+    def validate(self) -> str | None:
+        if self.pause_max_s < self.pause_min_s:
+            return "pause_max_s must be >= pause_min_s"
+        if self.amplitude_mean - self.amplitude_truncation_sd * self.amplitude_sd <= 0.0:
+            return "amplitude_sd: the smallest amplitude (mean - truncation_sd * sd) must be > 0"
+        return None
+
+
+@dataclass(frozen=True)
+class RecordedMotion:
+    """The ``recorded`` breathing model (docs/method.md §3.7; ``ipao evaluate --motion recorded
+    --motion-trace FILE``): scenario i reads the trace from ``i * scenario_offset_s`` on."""
+
+    scenario_offset_s: float = field(default=10.0, metadata=check(0.0, MAX_SIGNAL_S))
+
+
+@dataclass(frozen=True)
+class MotionModels:
+    """Parameters of the breathing models beyond the study's (``[motion.irregular]``,
+    ``[motion.recorded]``); the study's own model is ``[breathing]``."""
+
+    irregular: IrregularMotion = field(default_factory=IrregularMotion)
+    recorded: RecordedMotion = field(default_factory=RecordedMotion)
+
+
+@dataclass(frozen=True)
 class ExperimentConfig:
     """The whole study's settings (``data/experiment.toml``)."""
 
@@ -395,8 +481,17 @@ class ExperimentConfig:
     seeds: Seeds = field(default_factory=Seeds)
     evaluation: Evaluation = field(default_factory=Evaluation)
     filtering: Filtering = field(default_factory=Filtering)
+    timing_uncertainty: TimingUncertainty = field(default_factory=TimingUncertainty)
+    motion: MotionModels = field(default_factory=MotionModels)
+
+    #: Left out of :func:`config_hash` (they change neither plans nor the study's evaluation).
+    UNHASHED = ("timing_uncertainty", "motion")
 
     def validate(self) -> str | None:
+        u = self.timing_uncertainty
+        if self.timing.energy_switch_ms - u.energy_switch_truncation_sd * u.energy_switch_sd_ms <= 0.0:
+            return ("timing_uncertainty.energy_switch_sd_ms: the shortest energy switch "
+                    "(energy_switch_ms - truncation_sd * sd) must be > 0 ms")
         if not self.objectives:
             return "objectives: at least one [[objectives]] table is required"
         f = self.filtering
@@ -515,7 +610,8 @@ class IpaoVariant:
     description: str = ""
     start_plan: str = field(default="4dro", metadata=check(
         choices=("4dro", "4dro-converge", "ipo", "ipro"), doc="stored plan IPAO starts from"))
-    predictor: str = field(default="study", metadata=check(choices=("study", "oracle", "adaptive-period")))
+    predictor: str = field(default="study", metadata=check(choices=("study", "oracle", "adaptive-period",
+                                                                     "adaptive")))
     future_cycles: str = field(default="current", metadata=check(choices=("current", "nominal")))
     horizon: str = field(default="layer", metadata=check(choices=("layer", "two-layers", "field")))
     rest_dose: str = field(default="predicted", metadata=check(choices=("predicted", "occupancy")))

@@ -14,6 +14,12 @@ are done they are merged, in scenario order, into
                                       delivered, and at the planned times)
     <out>/timings_<predictor>.csv     IPAO per-layer solve wall times (the one non-reproducible file)
     <out>/cycles.csv                  the breathing cycles of every scenario (A, n, tau per field)
+
+Beyond the study (docs/method.md §3.7, §5.1): ``motion`` (``irregular``, ``recorded``) and
+``timing`` (``uncertain``) select other breathing and delivery-time models; the run's files
+then carry the models in their name (:attr:`RunSpec.run_tag`), the manifest and the CSV
+headers record their parameters, and ``irregular`` writes its cycles (with pauses and drift)
+to ``cycles_<tag>.csv``. The defaults (``study``, ``nominal``) are the study, bit for bit.
 """
 
 from __future__ import annotations
@@ -67,6 +73,10 @@ METHODS = ("4dro", "ipo", "ipro", "ipao")
 LAYER_COLUMNS = ("layer", "objective", "iterations", "predicted_correct", "signal_correct",
                  "weight_change", "phase_off_1", "phase_off_2", "phase_off_3plus", "wrong_half")
 CHUNK = 5  # scenarios per task; fixed so that checkpoints do not depend on the worker count
+#: Breathing models of ``ipao evaluate --motion`` (docs/method.md §3.7).
+MOTIONS = ("study", "irregular", "recorded")
+#: Delivery-time models of ``ipao evaluate --timing`` (docs/method.md §5.1).
+TIMINGS = ("nominal", "uncertain")
 
 
 @dataclass(frozen=True)
@@ -83,15 +93,29 @@ class RunSpec:
     ipao_budget: str = "study"
     variant: IpaoVariant | None = None   # an IPAO ablation (data/ablations.toml), or None
     tag: str = ""                        # name of the run's files; default: the predictor
+    motion: str = "study"                # breathing model (MOTIONS)
+    timing: str = "nominal"              # delivery-time model (TIMINGS)
+    ipao_clock: str = "nominal"          # IPAO's timing under uncertain timing (CLOCKS)
+    motion_trace: str = ""               # recorded motion: the CSV trace
+    motion_cm: float = 0.0               # irregular motion: cm of motion at amplitude 1
 
     @property
     def run_tag(self) -> str:
-        return self.tag or self.predictor
+        return (self.tag or self.predictor) + model_suffix(self.motion, self.timing, self.ipao_clock)
 
     @property
     def ipao_start(self) -> str:
         """The stored plan IPAO starts from."""
         return self.variant.start_plan if self.variant is not None else "4dro"
+
+
+def model_suffix(motion: str = "study", timing: str = "nominal", ipao_clock: str = "nominal") -> str:
+    """What a run's file names add for models beyond the study: ``""`` for the study's,
+    else e.g. ``-irregular``, ``-timing``, ``-irregular-timing-retime``."""
+    out = "" if motion == "study" else f"-{motion}"
+    if timing != "nominal":
+        out += "-timing" + ("-retime" if ipao_clock == "retime" else "")
+    return out
 
 
 # ---- worker side ---------------------------------------------------------------------------
@@ -169,6 +193,36 @@ def load_context(spec: RunSpec) -> WorkerContext:
     return ctx
 
 
+#: The beyond-the-study models of the last spec this process evaluated.
+_MODELS: tuple[tuple, tuple] | None = None
+
+
+def _beyond_models(spec: RunSpec, ctx: WorkerContext) -> tuple:
+    """``(scenarios, timing_sampler)`` of ``spec``: the motion source of sampled scenarios
+    (None = the study's sampler) and the true-timing sampler (None = nominal timing)."""
+    global _MODELS
+    from ..model.delivery import TimingSampler
+    from ..model.motion import IrregularSampler, RecordedScenarios, read_motion_trace
+
+    key = (spec.spot_file, spec.config_file, spec.motion, spec.timing, spec.motion_trace,
+           spec.motion_cm, spec.seed)
+    if _MODELS is not None and _MODELS[0] == key:
+        return _MODELS[1]
+    cfg, data = ctx.cfg, ctx.data
+    source = None
+    if spec.motion == "irregular":
+        source = IrregularSampler(data.mean_period_s, data.sd_period_s, cfg.breathing, spec.seed,
+                                  data.name, cfg.motion.irregular, spec.motion_cm)
+    elif spec.motion == "recorded":
+        source = RecordedScenarios(read_motion_trace(spec.motion_trace),
+                                   cfg.motion.recorded.scenario_offset_s, spec.motion_trace,
+                                   cfg.breathing.nominal_shape_n)
+    timing = (TimingSampler(cfg.timing_uncertainty, cfg.timing.energy_switch_ms, data.name)
+              if spec.timing == "uncertain" else None)
+    _MODELS = (key, (source, timing))
+    return _MODELS[1]
+
+
 def evaluate_chunk(task: tuple[RunSpec, tuple[int, ...]]) -> dict[str, np.ndarray]:
     """Evaluate all methods on scenarios ``task[1]``; returns column arrays (see merge)."""
     from ..optimize.ipao import experiment_ipao_settings, run_ipao, variant_settings
@@ -185,15 +239,20 @@ def evaluate_chunk(task: tuple[RunSpec, tuple[int, ...]]) -> dict[str, np.ndarra
     rows: dict[str, list] = {k: [] for k in ["scenario", "method", *metric_columns(),
                                              "delivery_time_s", "objective"]}
     dvhs, layers, timings, cycles = [], {}, {}, {}
+    source, timing_sampler = _beyond_models(spec, ctx)
     for index in indices:
-        scen = ctx.scenario(index)
+        # the nominal scenario (-1) keeps the nominal breathing and timing under every model
+        scen = ctx.scenario(index) if source is None or index < 0 else source.scenario(index, ctx.cover_ms)
+        true = None if timing_sampler is None or index < 0 else timing_sampler.draw(index, data.spots)
         for method in spec.methods:
             if method == "ipao":
                 settings = experiment_ipao_settings(cfg, predictor, spec.ipao_solver, spec.ipao_budget)
                 if spec.variant is not None:
                     settings = variant_settings(settings, spec.variant, cfg, data.mean_period_s)
+                if spec.ipao_clock != "nominal":
+                    settings = dataclasses.replace(settings, clock=spec.ipao_clock)
                 dl = run_ipao(stack, data.spots, ctx.objset, ctx.plans[method], scen,
-                              cfg.timing, settings, ctx.plan_spots[method])
+                              cfg.timing, settings, ctx.plan_spots[method], true)
                 lay = dl.layers
                 for k in LAYER_COLUMNS:
                     layers.setdefault(k, []).append(lay[k])
@@ -203,7 +262,7 @@ def evaluate_chunk(task: tuple[RunSpec, tuple[int, ...]]) -> dict[str, np.ndarra
                 timings.setdefault("solve_ms", []).append(lay["solve_ms"])
             else:
                 dl = replay(stack, data.spots, ctx.plans[method], scen, cfg.timing,
-                            ctx.plan_spots[method])
+                            ctx.plan_spots[method], true)
             met = scenario_metrics(dl.dose, data.rois, data.voxel_volume)
             rows["scenario"].append(index)
             rows["method"].append(method)
@@ -213,9 +272,12 @@ def evaluate_chunk(task: tuple[RunSpec, tuple[int, ...]]) -> dict[str, np.ndarra
             rows["objective"].append(ctx.objset.value(dl.dose))
             ctv = data.rois["CTV"]
             dvhs.append(dvh(dl.dose[ctv], data.voxel_volume[ctv], ctx.dvh_grid_gy))
-        if index >= 0:
+        if index >= 0 and spec.motion != "recorded":
             for k, v in cycles_table([scen]).items():
                 cycles.setdefault(k, []).append(v)
+            if spec.motion == "irregular":
+                for k, v in _irregular_columns(scen).items():
+                    cycles.setdefault(k, []).append(v)
     out = {f"row_{k}": np.asarray(v) for k, v in rows.items()}
     out["row_method"] = np.asarray(rows["method"], dtype="U8")
     out["dvh"] = np.asarray(dvhs, dtype=np.float64)
@@ -223,6 +285,17 @@ def evaluate_chunk(task: tuple[RunSpec, tuple[int, ...]]) -> dict[str, np.ndarra
         for k, v in table.items():
             out[prefix + k] = np.concatenate(v)
     return out
+
+
+def _irregular_columns(scen: BreathingScenario) -> dict[str, np.ndarray]:
+    """Per cycle of an ``irregular`` scenario (the order of :func:`cycles_table`): its pause,
+    s, and its field's baseline drift, amplitude units per minute."""
+    pause, drift = [], []
+    for fb in scen.fields:
+        c = fb.amplitude.size
+        pause.append(np.zeros(c) if fb.pause_ms is None else fb.pause_ms / 1000.0)
+        drift.append(np.full(c, 60000.0 * fb.drift_per_ms))
+    return {"pause_s": np.concatenate(pause), "drift_per_min": np.concatenate(drift)}
 
 
 # ---- driver side ---------------------------------------------------------------------------
@@ -348,11 +421,15 @@ def evaluate_file(spot_file: str | Path, out_dir: str | Path, methods: tuple[str
                   config_file: str | Path | None = None, executor=None, force: bool = False,
                   progress: bool = True, ipao_solver: str = "newton",
                   ipao_budget: str = "study", ablation: str | None = None,
-                  ablations_file: str | Path | None = None) -> dict:
+                  ablations_file: str | Path | None = None, motion: str = "study",
+                  timing: str = "nominal", ipao_clock: str = "nominal",
+                  motion_trace: str | Path | None = None) -> dict:
     """Evaluate ``methods`` on the nominal and ``n_scenarios`` sampled scenarios.
 
     With ``ablation`` (a name in ``ablations_file``, default data/ablations.toml) only IPAO
     runs, with that variant of the controller, and the files are named after the ablation.
+    ``motion``, ``timing``, ``ipao_clock`` and ``motion_trace``: the models beyond the study
+    (docs/method.md §3.7, §5.1); the defaults are the study's.
 
     Returns a summary dict (files written, scenarios per second, ...). Raises
     :class:`IpaoError` for bad options, a missing plan, or an existing run with other settings
@@ -381,8 +458,12 @@ def evaluate_file(spot_file: str | Path, out_dir: str | Path, methods: tuple[str
     if n_scenarios < 1:
         raise IpaoError(f"--scenarios must be >= 1, got {n_scenarios}")
     meta = read_spot_data(spot_file, matrices=False)
+    beyond = _beyond_manifest(spot_file, meta, cfg, motion, timing, ipao_clock, motion_trace,
+                              n_scenarios)
     spec = RunSpec(spot_file, config_file, tuple(methods), predictor, n_scenarios,
-                   cfg.seeds.evaluation, ipao_solver, ipao_budget, variant, ablation or "")
+                   cfg.seeds.evaluation, ipao_solver, ipao_budget, variant, ablation or "",
+                   motion, timing, ipao_clock, str(motion_trace or ""),
+                   float(beyond.get("motion", {}).get("motion_cm", 0.0)))
     digests = _plan_digest(spot_file, methods, meta.n_spots, cfg.min_spot_weight_mu, spec.ipao_start)
     _check_signal_length(spot_file, meta, cfg)
     out_dir = Path(out_dir)
@@ -394,6 +475,7 @@ def evaluate_file(spot_file: str | Path, out_dir: str | Path, methods: tuple[str
                 "ipao_source": source_fingerprint()}
     if variant is not None:
         manifest["ablation"] = {"name": ablation, **dataclasses.asdict(variant)}
+    manifest.update(beyond)  # nothing for the study's models: their manifest is unchanged
     man_path = parts / "manifest.json"
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -402,6 +484,58 @@ def evaluate_file(spot_file: str | Path, out_dir: str | Path, methods: tuple[str
     with output_lock(out_dir):
         return _evaluate_locked(out_dir, parts, man_path, manifest, spec, cfg, meta, methods,
                                 n_scenarios, predictor, executor, force, progress)
+
+
+def _beyond_manifest(spot_file: str, meta, cfg: ExperimentConfig, motion: str, timing: str,
+                     ipao_clock: str, motion_trace, n_scenarios: int) -> dict:
+    """Check the beyond-the-study options; the manifest entries that record them (none for
+    the study's models). One-line :class:`IpaoError` for bad options or a bad trace."""
+    from ..model.delivery import scenario_cover_ms
+    from ..model.motion import RecordedScenarios, read_motion_trace
+    from ..optimize.ipao import CLOCKS
+
+    if motion not in MOTIONS:
+        raise IpaoError(f"unknown motion model '{motion}' (known: {', '.join(MOTIONS)})")
+    if timing not in TIMINGS:
+        raise IpaoError(f"unknown timing model '{timing}' (known: {', '.join(TIMINGS)})")
+    if ipao_clock not in CLOCKS:
+        raise IpaoError(f"unknown IPAO clock '{ipao_clock}' (known: {', '.join(CLOCKS)})")
+    if ipao_clock != "nominal" and timing == "nominal":
+        raise IpaoError("--ipao-timing retime needs --timing uncertain (with nominal timing the "
+                        "controller's clock is already exact)")
+    if (motion == "recorded") != bool(motion_trace):
+        raise IpaoError("--motion recorded needs --motion-trace FILE, and --motion-trace needs "
+                        "--motion recorded")
+    out: dict = {}
+    if motion == "irregular":
+        irr = cfg.motion.irregular
+        motion_cm = irr.motion_cm
+        if motion_cm <= 0.0:
+            from ..core.config import load_phantom_config
+            from ..core.errors import ConfigError
+            try:
+                motion_cm = load_phantom_config(meta.name).patient.motion_cm
+            except ConfigError:
+                motion_cm = 0.0
+        if irr.drift_cm_per_min > 0.0 and motion_cm <= 0.0:
+            raise IpaoError(f"{spot_file}: phantom '{meta.name}' has no patient table with its motion; "
+                            "set motion.irregular.motion_cm (cm at amplitude 1) for the drift")
+        out["motion"] = {"model": "irregular", **dataclasses.asdict(irr), "motion_cm": motion_cm}
+    elif motion == "recorded":
+        traces = read_motion_trace(motion_trace)
+        source = RecordedScenarios(traces, cfg.motion.recorded.scenario_offset_s, str(motion_trace))
+        stored = [(p.weights, p.spots) for p in (read_plan(spot_file, m, meta.n_spots)
+                                                 for m in list_plans(spot_file) if m in METHODS)]
+        if stored:
+            source.check(n_scenarios, scenario_cover_ms(meta.spots, stored, cfg.timing))
+        digest = hashlib.sha256(Path(motion_trace).read_bytes()).hexdigest()[:16]
+        out["motion"] = {"model": "recorded", "trace": str(motion_trace), "trace_sha256": digest,
+                         **dataclasses.asdict(cfg.motion.recorded)}
+    if timing == "uncertain":
+        out["timing"] = {"model": "uncertain", **dataclasses.asdict(cfg.timing_uncertainty),
+                         "nominal_energy_switch_ms": cfg.timing.energy_switch_ms,
+                         "ipao_clock": ipao_clock}
+    return out
 
 
 def _check_signal_length(spot_file: str, meta, cfg: ExperimentConfig) -> None:
@@ -503,6 +637,9 @@ def merge(out_dir: Path, parts: Path, chunks, chunk_path, spec: RunSpec, manifes
               f"seed={manifest['seed']} config_hash={manifest['config_hash']} "
               f"plans={json.dumps(manifest['plans'], sort_keys=True)} "
               f"ipao={provenance()['ipao_version']} git={provenance()['git_commit']}")
+    for key in ("motion", "timing"):  # models beyond the study, with their parameters and seeds
+        if key in manifest:
+            header += f" {key}={json.dumps(manifest[key], sort_keys=True)}"
     cols = ["scenario", "method", *metric_columns(), "delivery_time_s", "objective"]
     frame = pd.DataFrame({c: cat(f"row_{c}") for c in cols})
     frame.insert(0, "phantom", manifest["phantom"])
@@ -534,9 +671,16 @@ def merge(out_dir: Path, parts: Path, chunks, chunk_path, spec: RunSpec, manifes
         p = out_dir / f"timings_{pred}.csv"
         write_frame_atomic(p, tim, header + " (wall times: not reproducible)")
         files.append(p)
-    cyc = pd.DataFrame({k: cat(f"cycle_{k}") for k in CYCLE_COLUMNS})
-    p = out_dir / "cycles.csv"
-    write_frame_atomic(p, cyc, f"ipao evaluate breathing cycles phantom={manifest['phantom']} seed={manifest['seed']}")
+    if spec.motion == "recorded":  # the trace is the record of the breathing
+        return files
+    columns = CYCLE_COLUMNS + (("pause_s", "drift_per_min") if spec.motion == "irregular" else ())
+    cyc = pd.DataFrame({k: cat(f"cycle_{k}") for k in columns})
+    name = "cycles.csv" if spec.motion == "study" else f"cycles{model_suffix(spec.motion)}.csv"
+    p = out_dir / name
+    what = f"ipao evaluate breathing cycles phantom={manifest['phantom']} seed={manifest['seed']}"
+    if "motion" in manifest:
+        what += f" motion={json.dumps(manifest['motion'], sort_keys=True)}"
+    write_frame_atomic(p, cyc, what)
     files.append(p)
     return files
 

@@ -22,7 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core.config import DeliveryTimeModel
+from ..core.config import DeliveryTimeModel, stream_key
+from .motion import truncated_normal
 
 #: Spots whose z differ by less than this (cm) are one raster row.
 ROW_TOLERANCE_CM = 1e-3
@@ -105,28 +106,35 @@ def scan_times_ms(y_cm: np.ndarray, z_cm: np.ndarray, timing: DeliveryTimeModel)
 
 
 def transition_ms(y_cm: np.ndarray, z_cm: np.ndarray, layer_end: np.ndarray,
-                  timing: DeliveryTimeModel) -> np.ndarray:
+                  timing: DeliveryTimeModel, switch_ms: np.ndarray | None = None) -> np.ndarray:
     """Beam-off time from the end of spot k to the start of spot k+1, ms, shape (n-1,).
 
     ``beta_k + gamma_k``: the scanning time beta from spot k's position to spot k+1's, plus the
     energy switch gamma when spot k is the last of its layer (``layer_end[k]``, shape (n-1,) or
     (n,)). The one formula of docs/method.md §5, used by the delivery-time model and by the IPAO
-    controller for the start of the next layer.
+    controller for the start of the next layer. ``switch_ms`` (shape (n,) or (n-1,)): the true
+    energy-switch time after each spot's layer (:class:`SpotTiming`, docs/method.md §5.1)
+    instead of the nominal ``timing.energy_switch_ms``.
     """
     beta = scan_times_ms(y_cm, z_cm, timing)
     ends = np.asarray(layer_end, dtype=bool)[:beta.size]
-    return beta + np.where(ends, timing.energy_switch_ms, 0.0)
+    gamma = timing.energy_switch_ms if switch_ms is None else np.asarray(switch_ms)[:beta.size]
+    return beta + np.where(ends, gamma, 0.0)
 
 
 def spot_intervals_ms(weights: np.ndarray, field: np.ndarray, layer: np.ndarray, y_cm: np.ndarray,
-                      z_cm: np.ndarray, timing: DeliveryTimeModel) -> np.ndarray:
+                      z_cm: np.ndarray, timing: DeliveryTimeModel,
+                      true: SpotTiming | None = None) -> np.ndarray:
     """Time from the start of spot k to the start of spot k+1, ms, shape (n,).
 
     ``alpha(x_k) x_k + beta_k + gamma_k`` (:func:`transition_ms`): beta between every two
     consecutive spots, gamma (energy switch) on top after the last spot of a layer. The entry of
     a field's last spot is its irradiation time plus gamma (the field ends there; the next field
-    restarts at t = 0, so that entry never enters a start time).
+    restarts at t = 0, so that entry never enters a start time). ``true``: the scenario's true
+    timing of these spots (docs/method.md §5.1; aligned with ``weights``), else the nominal model.
     """
+    if true is not None:
+        return _true_intervals_ms(weights, field, layer, y_cm, z_cm, timing, true)
     x = np.asarray(weights, dtype=float)
     n = x.size
     interval = dose_rate_ms_per_mu(x, timing) * x
@@ -142,8 +150,32 @@ def spot_intervals_ms(weights: np.ndarray, field: np.ndarray, layer: np.ndarray,
     return interval
 
 
+def _true_intervals_ms(weights, field, layer, y_cm, z_cm, timing: DeliveryTimeModel,
+                       true: SpotTiming) -> np.ndarray:
+    """:func:`spot_intervals_ms` with the scenario's dose-rate factors and switch times; the
+    same operations in the same order, so factors of exactly 1 and switch times equal to the
+    nominal one give the nominal intervals bit for bit."""
+    x = np.asarray(weights, dtype=float)
+    n = x.size
+    scale = np.asarray(true.alpha_scale, dtype=float)
+    switch = np.asarray(true.switch_ms, dtype=float)
+    interval = (dose_rate_ms_per_mu(x, timing) * scale) * x
+    ends = layer_ends(layer)
+    if n > 1:
+        interval[:-1] += transition_ms(y_cm, z_cm, ends, timing, switch)
+        f = np.asarray(field)
+        last_of_field = np.r_[f[1:] != f[:-1], True]
+        interval[last_of_field] = ((dose_rate_ms_per_mu(x[last_of_field], timing)
+                                    * scale[last_of_field]) * x[last_of_field]
+                                   + switch[last_of_field])
+    elif n == 1:
+        interval[0] += switch[0]
+    return interval
+
+
 def spot_start_times(weights: np.ndarray, field: np.ndarray, layer: np.ndarray,
-                     y_cm: np.ndarray, z_cm: np.ndarray, timing: DeliveryTimeModel) -> np.ndarray:
+                     y_cm: np.ndarray, z_cm: np.ndarray, timing: DeliveryTimeModel,
+                     true: SpotTiming | None = None) -> np.ndarray:
     """Start time of every spot relative to the start of its field, ms, shape (n,).
 
     Parameters
@@ -156,8 +188,11 @@ def spot_start_times(weights: np.ndarray, field: np.ndarray, layer: np.ndarray,
         Beam's-eye-view spot positions, cm.
     timing : DeliveryTimeModel
         Delivery-time model parameters.
+    true : SpotTiming, optional
+        The scenario's true dose-rate factors and switch times of these spots (docs/method.md
+        §5.1); default the nominal model.
     """
-    interval = spot_intervals_ms(weights, field, layer, y_cm, z_cm, timing)
+    interval = spot_intervals_ms(weights, field, layer, y_cm, z_cm, timing, true)
     field = np.asarray(field)
     starts = np.zeros(interval.size)
     if interval.size == 0:
@@ -180,21 +215,92 @@ def field_durations_ms(weights: np.ndarray, field: np.ndarray, layer: np.ndarray
 
 
 def spot_end_ms(start_ms: np.ndarray | float, weights: np.ndarray | float,
-                timing: DeliveryTimeModel) -> np.ndarray | float:
-    """End of each spot's irradiation, ``t_k + alpha(x_k) x_k``, ms (same shape as the inputs)."""
+                timing: DeliveryTimeModel,
+                alpha_scale: np.ndarray | float | None = None) -> np.ndarray | float:
+    """End of each spot's irradiation, ``t_k + alpha(x_k) x_k``, ms (same shape as the inputs).
+
+    ``alpha_scale``: the true dose-rate factor of each spot (docs/method.md §5.1), default 1.
+    """
     x = np.asarray(weights, dtype=float)
-    end = np.asarray(start_ms) + dose_rate_ms_per_mu(x, timing) * x
+    rate = dose_rate_ms_per_mu(x, timing)
+    if alpha_scale is not None:
+        rate = rate * np.asarray(alpha_scale, dtype=float)
+    end = np.asarray(start_ms) + rate * x
     return end if end.ndim else float(end)
 
 
 def field_end_ms(start_ms: np.ndarray, weights: np.ndarray, field: np.ndarray,
-                 timing: DeliveryTimeModel) -> np.ndarray:
+                 timing: DeliveryTimeModel, true: SpotTiming | None = None) -> np.ndarray:
     """End of each field's last spot irradiation given the spot start times, ms, (n_fields,)."""
-    end = spot_end_ms(start_ms, weights, timing)
+    end = spot_end_ms(start_ms, weights, timing, None if true is None else true.alpha_scale)
     field = np.asarray(field)
     out = np.zeros(int(field.max()) + 1 if field.size else 0)
     np.maximum.at(out, field, end)
     return out
+
+
+@dataclass(frozen=True)
+class SpotTiming:
+    """The true delivery-time parameters of some spots in one scenario (docs/method.md §5.1).
+
+    Arrays are aligned with the spot arrays they are passed with (take a subset with
+    :meth:`take`).
+
+    Attributes
+    ----------
+    switch_ms : (n,) float
+        Energy-switch time gamma after the layer of each spot, ms (used where the spot is the
+        last of its layer).
+    alpha_scale : (n,) float
+        Factor on the dose rate alpha(x) of each spot (> 0).
+    """
+
+    switch_ms: np.ndarray
+    alpha_scale: np.ndarray
+
+    def take(self, idx: np.ndarray | slice) -> SpotTiming:
+        """The timing of spots ``idx`` (an index array or slice into these arrays)."""
+        return SpotTiming(self.switch_ms[idx], self.alpha_scale[idx])
+
+
+class TimingSampler:
+    """Draws the true delivery-time parameters of a scenario (docs/method.md §5.1).
+
+    Per energy layer of the spot grid the energy switch that follows it, gamma ~ normal(
+    nominal, sd) truncated at +- k sd; per layer or per spot a dose-rate factor ~ normal(1, sd)
+    truncated at +- k sd. Drawn per grid layer and grid spot, not per plan, so every method
+    meets the same delivery machine in a scenario (common random numbers). Scenario i has its
+    own stream (the ``seed``, a stable key of the phantom name and i), independent of the
+    breathing streams.
+
+    Parameters
+    ----------
+    uncertainty : TimingUncertainty
+    nominal_switch_ms : float
+        The nominal energy-switch time (``[timing] energy_switch_ms``), ms.
+    phantom : str
+        Phantom name, mixed into the stream.
+    """
+
+    def __init__(self, uncertainty, nominal_switch_ms: float, phantom: str):
+        self.u = uncertainty
+        self.nominal_switch_ms = float(nominal_switch_ms)
+        self.phantom_key = stream_key(phantom)
+
+    def draw(self, scenario: int, spots) -> SpotTiming:
+        """The true timing of every spot of ``spots`` (a SpotTable) in scenario ``scenario``."""
+        u = self.u
+        ss = np.random.SeedSequence(u.seed, spawn_key=(self.phantom_key, int(scenario)))
+        rng = np.random.default_rng(ss)
+        layer = np.asarray(spots.layer, dtype=np.int64)
+        n_layers = int(layer.max()) + 1 if layer.size else 0
+        gamma = truncated_normal(rng.random(n_layers), self.nominal_switch_ms,
+                                 u.energy_switch_sd_ms, u.energy_switch_truncation_sd)
+        n_factors = n_layers if u.dose_rate_per == "layer" else layer.size
+        factor = truncated_normal(rng.random(n_factors), 1.0, u.dose_rate_sd,
+                                  u.dose_rate_truncation_sd)
+        scale = factor[layer] if u.dose_rate_per == "layer" else factor
+        return SpotTiming(gamma[layer], scale)
 
 
 @dataclass

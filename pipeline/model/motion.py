@@ -88,25 +88,43 @@ class FieldBreathing:
         tau of each cycle, ms.
     shape_n : (c,) int
         n of each cycle.
+    pause_ms : (c,) float or None
+        ``irregular`` motion (docs/method.md §3.7): an end-exhale pause after each cycle's
+        exhalation, ms (a = baseline, falling half); None = no pauses (the study).
+    drift_per_ms : float
+        ``irregular`` motion: linear baseline drift, amplitude units per ms since the field's
+        start (0 = none, the study).
     """
 
     amplitude: np.ndarray
     period_ms: np.ndarray
     shape_n: np.ndarray
+    pause_ms: np.ndarray | None = None
+    drift_per_ms: float = 0.0
+
+    @property
+    def regular(self) -> bool:
+        """The study's signal: no pauses, no drift (its arithmetic is kept exactly)."""
+        return self.pause_ms is None and self.drift_per_ms == 0.0
+
+    @property
+    def cycle_length_ms(self) -> np.ndarray:
+        """Length of each cycle including its pause, ms, shape (c,)."""
+        return self.period_ms if self.pause_ms is None else self.period_ms + self.pause_ms
 
     @property
     def start_ms(self) -> np.ndarray:
         """Start time of each cycle, ms, shape (c,)."""
-        return np.concatenate([[0.0], np.cumsum(self.period_ms)[:-1]])
+        return np.concatenate([[0.0], np.cumsum(self.cycle_length_ms)[:-1]])
 
     @property
     def duration_ms(self) -> float:
-        return float(np.sum(self.period_ms))
+        return float(np.sum(self.cycle_length_ms))
 
     def cycle_index(self, t_ms: np.ndarray) -> np.ndarray:
         """Index of the cycle containing each time (ms since the field's start)."""
         t = np.asarray(t_ms, dtype=float)
-        ends = np.cumsum(self.period_ms)
+        ends = np.cumsum(self.cycle_length_ms)
         if np.any(t >= ends[-1]) or np.any(t < 0):
             raise ValueError(
                 f"time outside the scenario's signal (0 to {ends[-1]:.0f} ms): "
@@ -118,7 +136,13 @@ class FieldBreathing:
         c = self.cycle_index(t_ms)
         local = np.asarray(t_ms, dtype=float) - self.start_ms[c]
         tau = self.period_ms[c]
-        a = lujan(local, self.amplitude[c], tau, self.shape_n[c])
+        if self.regular:
+            a = lujan(local, self.amplitude[c], tau, self.shape_n[c])
+            return a, local < 0.5 * tau
+        pausing = local >= tau
+        a = np.where(pausing, 0.0, lujan(np.minimum(local, tau), self.amplitude[c], tau,
+                                         self.shape_n[c]))
+        a = a + self.drift_per_ms * np.asarray(t_ms, dtype=float)
         return a, local < 0.5 * tau
 
     def phase_at(self, t_ms: np.ndarray) -> np.ndarray:
@@ -226,10 +250,15 @@ class CycleSampler:
         self.seed = int(seed)
         self.phantom_key = stream_key(phantom)
 
+    def _amplitude_law(self) -> tuple[float, float, float]:
+        """(mean, sd, truncation in sd) of the per-cycle amplitude A."""
+        b = self.breathing
+        return b.amplitude_mean, b.amplitude_sd, b.truncation_sd
+
     def _block(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         b = self.breathing
         u = rng.random((2, CYCLE_BLOCK))
-        amp = truncated_normal(u[0], b.amplitude_mean, b.amplitude_sd, b.truncation_sd)
+        amp = truncated_normal(u[0], *self._amplitude_law())
         tau = truncated_normal(u[1], self.mu_tau_ms, self.sd_tau_ms, b.truncation_sd)
         n = np.asarray(b.shape_n)[rng.integers(0, len(b.shape_n), CYCLE_BLOCK)]
         return amp, tau, n
@@ -254,6 +283,259 @@ class CycleSampler:
         """Scenario ``index`` covering ``cover_ms[f]`` ms of every field f."""
         fields = tuple(self.field_signal(index, f, float(c)) for f, c in enumerate(cover_ms))
         return BreathingScenario(fields, index)
+
+    def scenarios(self, indices, cover_ms: np.ndarray) -> list[BreathingScenario]:
+        return [self.scenario(int(i), cover_ms) for i in indices]
+
+
+class IrregularSampler(CycleSampler):
+    """Cycles of the ``irregular`` breathing model (docs/method.md §3.7).
+
+    A, tau and n come from the study's stream of every (scenario, field), drawn the same way,
+    with the amplitude law of ``[motion.irregular]`` (wider, beyond the 4DCT's end-inhale). Two
+    more streams per (scenario, field), keyed by ``irregular.seed``: the field's baseline
+    drift rate (one draw) and the end-exhale pauses (two uniforms per cycle, in blocks of
+    :data:`CYCLE_BLOCK` alongside the cycles). With the study's amplitude law, zero drift and no
+    pauses it draws the study's scenarios exactly.
+
+    Parameters
+    ----------
+    mean_period_s, sd_period_s, breathing, seed, phantom
+        As :class:`CycleSampler`.
+    irregular : IrregularMotion
+    motion_cm : float
+        Motion at amplitude 1, cm (converts the drift from cm/min to amplitude units).
+    """
+
+    def __init__(self, mean_period_s: float, sd_period_s: float, breathing: BreathingModel,
+                 seed: int, phantom: str, irregular, motion_cm: float):
+        super().__init__(mean_period_s, sd_period_s, breathing, seed, phantom)
+        self.irregular = irregular
+        self.motion_cm = float(motion_cm)
+
+    def _amplitude_law(self) -> tuple[float, float, float]:
+        r = self.irregular
+        return r.amplitude_mean, r.amplitude_sd, r.amplitude_truncation_sd
+
+    def field_signal(self, scenario: int, field: int, cover_ms: float) -> FieldBreathing:
+        r = self.irregular
+        ss = np.random.SeedSequence(self.seed, spawn_key=(self.phantom_key, scenario, field))
+        rng = np.random.default_rng(ss)
+        extra = np.random.SeedSequence(r.seed, spawn_key=(self.phantom_key, scenario, field))
+        drift_rng, pause_rng = (np.random.default_rng(c) for c in extra.spawn(2))
+        amps, taus, ns, pauses = [], [], [], []
+        total = 0.0
+        while total <= cover_ms:
+            a, t, n = self._block(rng)
+            u = pause_rng.random((2, CYCLE_BLOCK))
+            pause = np.where(u[0] < r.pause_probability,
+                             1000.0 * (r.pause_min_s + u[1] * (r.pause_max_s - r.pause_min_s)), 0.0)
+            amps.append(a)
+            taus.append(t)
+            ns.append(n)
+            pauses.append(pause)
+            total += float((t + pause).sum())
+        amp, tau, n = np.concatenate(amps), np.concatenate(taus), np.concatenate(ns)
+        pause = np.concatenate(pauses)
+        keep = int(np.searchsorted(np.cumsum(tau + pause), cover_ms, side="right")) + 1
+        rate_cm_per_min = float(truncated_normal(drift_rng.random(1), 0.0, r.drift_cm_per_min, 2.0)[0])
+        drift = 0.0
+        if rate_cm_per_min != 0.0:
+            if self.motion_cm <= 0.0:
+                raise ValueError("irregular motion with drift needs the motion in cm at amplitude 1")
+            drift = rate_cm_per_min / self.motion_cm / 60000.0
+        pause = pause[:keep]
+        return FieldBreathing(amp[:keep], tau[:keep], n[:keep].astype(np.int64),
+                              pause if np.any(pause > 0) else None, drift)
+
+
+def read_motion_trace(path) -> dict[int | None, tuple[np.ndarray, np.ndarray]]:
+    """Read a recorded breathing trace (docs/method.md §3.7): a CSV with a header and columns
+    ``time_s``, ``amplitude`` and optionally ``field``.
+
+    Amplitudes are in the units of the phase bins (1 = the 4DCT's end-inhale amplitude, 0 =
+    end-exhale). Times are s, strictly increasing per field, from >= 0. Returns ``{field:
+    (time_ms, amplitude)}``; the key is None when there is no ``field`` column (one trace for
+    every field). Raises :class:`ipao.core.errors.IpaoError` with a one-line message otherwise.
+    """
+    import csv
+    from pathlib import Path
+
+    from ..core.errors import IpaoError
+
+    p = Path(path)
+    try:
+        with p.open(newline="") as fh:
+            lines = [ln for ln in fh if ln.strip() and not ln.lstrip().startswith("#")]
+    except FileNotFoundError:
+        raise IpaoError(f"{p}: motion trace not found") from None
+    except IsADirectoryError:
+        raise IpaoError(f"{p}: motion trace is a directory, expected a CSV file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise IpaoError(f"{p}: cannot read the motion trace ({type(exc).__name__})") from None
+    rows = list(csv.reader(lines))
+    if not rows:
+        raise IpaoError(f"{p}: motion trace is empty (expected columns time_s, amplitude)")
+    head = [h.strip().lower() for h in rows[0]]
+    for col in ("time_s", "amplitude"):
+        if col not in head:
+            raise IpaoError(f"{p}: motion trace has no '{col}' column (header: {', '.join(head)})")
+    cols = {c: head.index(c) for c in ("time_s", "amplitude", "field") if c in head}
+    values = {c: [] for c in cols}
+    for lineno, row in enumerate(rows[1:], start=2):
+        if len(row) != len(head):
+            raise IpaoError(f"{p}: row {lineno} has {len(row)} values, the header {len(head)}")
+        for c, i in cols.items():
+            try:
+                v = float(row[i])
+            except ValueError:
+                raise IpaoError(f"{p}: row {lineno}: {c} {row[i].strip()!r} is not a number") from None
+            if not np.isfinite(v):
+                raise IpaoError(f"{p}: row {lineno}: {c} is not finite")
+            values[c].append(v)
+    t = np.asarray(values["time_s"])
+    a = np.asarray(values["amplitude"])
+    if "field" in values:
+        f = np.asarray(values["field"])
+        if np.any(f != np.round(f)) or np.any(f < 0):
+            raise IpaoError(f"{p}: field must be a whole number >= 0")
+        keys = [int(k) for k in np.unique(f)]
+        groups = {k: f == k for k in keys}
+    else:
+        groups = {None: np.ones(t.size, dtype=bool)}
+    out = {}
+    for k, sel in groups.items():
+        tk, ak = t[sel], a[sel]
+        what = "the trace" if k is None else f"field {k}"
+        if tk.size < 2:
+            raise IpaoError(f"{p}: {what} has fewer than 2 samples")
+        if tk[0] < 0 or np.any(np.diff(tk) <= 0):
+            raise IpaoError(f"{p}: time_s of {what} must start at >= 0 and increase strictly")
+        if np.any(np.abs(ak) > 10.0):
+            raise IpaoError(f"{p}: amplitude of {what} beyond +-10 (expected units of the phase "
+                            "bins: 1 = end-inhale of the 4DCT, 0 = end-exhale)")
+        out[k] = (1000.0 * tk, ak)
+    return out
+
+
+@dataclass(frozen=True)
+class TraceBreathing:
+    """A recorded breathing signal during one field (docs/method.md §3.7), from its t = 0.
+
+    The amplitude between samples is interpolated linearly; a time is on the rising half when
+    the trace increases over its sample interval. Cycles (for the predictors) start where the
+    trace turns from not rising to rising; a cycle's A is its largest sample, its n the nominal
+    one (a trace has no n).
+
+    Attributes
+    ----------
+    time_ms : (m,) float
+        Sample times, ms since the field's start, from 0, increasing.
+    trace : (m,) float
+        Amplitude at the samples.
+    """
+
+    time_ms: np.ndarray
+    trace: np.ndarray
+    nominal_shape_n: int = 2
+    regular = False  # not the study's signal: values come from the trace
+
+    def __post_init__(self):
+        up = np.diff(self.trace) > 0
+        starts = np.flatnonzero(up & ~np.r_[False, up[:-1]])
+        start = np.unique(np.r_[0.0, self.time_ms[starts]])
+        bounds = np.r_[start, self.time_ms[-1]]
+        length = np.diff(bounds)
+        sample_cycle = np.clip(np.searchsorted(bounds, self.time_ms, side="right") - 1, 0, start.size - 1)
+        peak = np.full(start.size, -np.inf)
+        np.maximum.at(peak, sample_cycle, self.trace)
+        object.__setattr__(self, "_start", start)
+        object.__setattr__(self, "_length", length)
+        object.__setattr__(self, "_peak", peak)
+
+    @property
+    def start_ms(self) -> np.ndarray:
+        return self._start
+
+    @property
+    def cycle_length_ms(self) -> np.ndarray:
+        return self._length
+
+    @property
+    def period_ms(self) -> np.ndarray:
+        return self._length
+
+    @property
+    def amplitude(self) -> np.ndarray:
+        return self._peak
+
+    @property
+    def shape_n(self) -> np.ndarray:
+        return np.full(self._start.size, self.nominal_shape_n, dtype=np.int64)
+
+    @property
+    def duration_ms(self) -> float:
+        return float(self.time_ms[-1])
+
+    def cycle_index(self, t_ms: np.ndarray) -> np.ndarray:
+        t = np.asarray(t_ms, dtype=float)
+        if np.any(t >= self.time_ms[-1]) or np.any(t < 0):
+            raise ValueError(
+                f"time outside the recorded trace (0 to {self.time_ms[-1]:.0f} ms): "
+                f"{float(np.min(t)):.0f} to {float(np.max(t)):.0f} ms")
+        return np.searchsorted(np.r_[self._start[1:], np.inf], t, side="right")
+
+    def state(self, t_ms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        t = np.asarray(t_ms, dtype=float)
+        self.cycle_index(t)  # range check
+        seg = np.clip(np.searchsorted(self.time_ms, t, side="right") - 1, 0, self.time_ms.size - 2)
+        a = np.interp(t, self.time_ms, self.trace)
+        return a, self.trace[seg + 1] > self.trace[seg]
+
+    def phase_at(self, t_ms: np.ndarray) -> np.ndarray:
+        a, rising = self.state(t_ms)
+        return phase_of(a, rising)
+
+
+class RecordedScenarios:
+    """Scenarios from a recorded trace (docs/method.md §3.7): scenario i gives field f the
+    trace of f (or the one trace) from ``i * offset_s`` on, restarted at t = 0."""
+
+    def __init__(self, traces: dict, offset_s: float, source: str = "the motion trace",
+                 nominal_shape_n: int = 2):
+        self.traces = traces
+        self.offset_ms = 1000.0 * float(offset_s)
+        self.source = source
+        self.nominal_shape_n = int(nominal_shape_n)
+
+    def check(self, n_scenarios: int, cover_ms: np.ndarray) -> None:
+        """One-line :class:`IpaoError` unless every scenario and field is covered."""
+        from ..core.errors import IpaoError
+
+        for f, c in enumerate(np.asarray(cover_ms, dtype=float)):
+            key = f if f in self.traces else None
+            if key not in self.traces:
+                raise IpaoError(f"{self.source}: no trace for field {f} (fields: "
+                                f"{', '.join(str(k) for k in self.traces)})")
+            t = self.traces[key][0]
+            need = (n_scenarios - 1) * self.offset_ms + c
+            if t[-1] - t[0] <= need:
+                raise IpaoError(f"{self.source}: {'the trace' if key is None else f'field {f}'} covers "
+                                f"{(t[-1] - t[0]) / 1000:.1f} s; {n_scenarios} scenarios need "
+                                f"{need / 1000:.1f} s (scenario offset x {n_scenarios - 1} + the "
+                                f"{c / 1000:.1f} s signal per field); use fewer scenarios, a smaller "
+                                "motion.recorded.scenario_offset_s or a longer trace")
+
+    def scenario(self, index: int, cover_ms: np.ndarray) -> BreathingScenario:
+        fields = []
+        for f, c in enumerate(np.asarray(cover_ms, dtype=float)):
+            t, a = self.traces[f if f in self.traces else None]
+            t0 = t[0] + index * self.offset_ms
+            sel = (t > t0) & (t <= t0 + c + (t[-1] - t[0]))
+            tt = np.r_[t0, t[sel]]
+            aa = np.r_[np.interp(t0, t, a), a[sel]]
+            fields.append(TraceBreathing(tt - t0, aa, self.nominal_shape_n))
+        return BreathingScenario(tuple(fields), index)
 
     def scenarios(self, indices, cover_ms: np.ndarray) -> list[BreathingScenario]:
         return [self.scenario(int(i), cover_ms) for i in indices]
@@ -340,7 +622,10 @@ class ObservedBreathing:
         c = int(signal.cycle_index(np.array([self.now_ms]))[0])
         local = self.now_ms - signal.start_ms[c]
         amp, n = float(signal.amplitude[c]), int(signal.shape_n[c])
-        a = float(lujan(local, amp, signal.period_ms[c], n))
+        if not signal.regular:  # pauses and drift: the signal's own value now
+            a = float(signal.state(np.array([self.now_ms]))[0][0])
+        else:
+            a = float(lujan(local, amp, signal.period_ms[c], n))
         return a, bool(local < 0.5 * signal.period_ms[c]), amp, n
 
     def completed_periods_ms(self) -> np.ndarray:
@@ -348,9 +633,37 @@ class ObservedBreathing:
         done = []
         for f in range(self.field + 1):
             sig = self.scenario.fields[f]
-            ends = np.cumsum(sig.period_ms)
-            done.append(sig.period_ms[ends <= self._seen_until(f)])
+            length = sig.cycle_length_ms
+            ends = np.cumsum(length)
+            done.append(length[ends <= self._seen_until(f)])
         return np.concatenate(done)
+
+    def amplitude_at(self, field: int, t_ms: np.ndarray) -> np.ndarray:
+        """Observed amplitude a(t) at past times ``t_ms`` (ms since the start of ``field``)."""
+        t = np.asarray(t_ms, dtype=float)
+        until = self._seen_until(field)
+        if t.size and float(t.max()) > until:
+            raise LookAheadError(f"asked for the signal at {float(t.max()):.1f} ms of field {field}, "
+                                 f"observed only up to {until:.1f} ms")
+        return self.scenario.fields[field].state(t)[0]
+
+    def completed_cycles(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(field, start_ms, length_ms)`` of every cycle completed by now, in order: a cycle
+        is seen to end when the next inhalation starts (its pause included)."""
+        out = ([], [], [])
+        for f in range(self.field + 1):
+            sig = self.scenario.fields[f]
+            length = sig.cycle_length_ms
+            done = np.cumsum(length) <= self._seen_until(f)
+            out[0].append(np.full(int(done.sum()), f))
+            out[1].append(sig.start_ms[done])
+            out[2].append(length[done])
+        return tuple(np.concatenate(v) for v in out)
+
+    def current_cycle_start_ms(self) -> float:
+        """Start of the cycle in progress now (an observed end-exhale), ms in this field."""
+        signal = self.scenario.fields[self.field]
+        return float(signal.start_ms[int(signal.cycle_index(np.array([self.now_ms]))[0])])
 
     def true_phases(self, spot_field: np.ndarray, t_ms: np.ndarray) -> np.ndarray:
         """True phases at any times, future included: only for a ``lookahead`` (oracle) view."""
@@ -407,7 +720,13 @@ def predict_phases_new_field(t_ms: np.ndarray, amplitude: float, shape_n: int,
     return _phases_from_angle(np.pi * np.asarray(t_ms, dtype=float) / period_ms, amplitude, shape_n)
 
 
-PREDICTORS = ("study", "oracle", "adaptive-period")
+PREDICTORS = ("study", "oracle", "adaptive-period", "adaptive")
+#: Completed cycles the ``adaptive`` predictor averages its period and amplitude over.
+ADAPTIVE_WINDOW = 5
+#: Samples per completed cycle the ``adaptive`` predictor reads to find its peak.
+ADAPTIVE_SAMPLES = 64
+#: How far back (ms) the ``adaptive`` predictor looks to tell rising from falling.
+ADAPTIVE_SLOPE_MS = 20.0
 #: What a predictor assumes about cycles that have not started: the current cycle's A and n
 #: (the study's reading), or the nominal ones (the source is ambiguous).
 FUTURE_CYCLES = ("current", "nominal")
@@ -425,6 +744,8 @@ class Predictor:
       only error comes from the timing of re-optimized weights differing from the planned ones).
     * ``adaptive-period`` — as ``study`` but tau is the mean period of the cycles completed so far
       in this scenario (all fields), falling back to mu_tau before the first cycle completes.
+    * ``adaptive`` — sees only the observed signal (docs/method.md §8): tau, A and the baseline
+      estimated from the completed cycles, n the nominal one (:meth:`adaptive_estimate`).
     """
 
     kind: str
@@ -472,6 +793,8 @@ class Predictor:
         t = np.asarray(spot_t_ms, dtype=float)
         if self.kind == "oracle":
             return observed.true_phases(spot_field, t)
+        if self.kind == "adaptive":
+            return self._predict_adaptive(observed, spot_field, t)
         tau = self.assumed_period_ms(observed)
         out = np.empty(t.shape, dtype=np.int8)
         here = spot_field == observed.field
@@ -488,5 +811,73 @@ class Predictor:
         out[here] = predict_phases_periodic(observed, t[here], tau)
         if np.any(~here):
             _, amp, n = current_angle(observed)
+            out[~here] = predict_phases_new_field(t[~here], amp, n, tau)
+        return out
+
+    def adaptive_estimate(self, observed: ObservedBreathing) -> dict[str, float]:
+        """What the ``adaptive`` predictor infers from the observed signal alone.
+
+        Over the last :data:`ADAPTIVE_WINDOW` completed cycles (all fields so far): the period
+        tau (mean cycle length, pauses included) and the amplitude A (mean of each cycle's
+        largest observed value above its own start, the end-exhale). In the current field: the
+        baseline at the current cycle's start and its drift rate (from the previous cycle start
+        of the field), the current value a(now) and whether it is rising (a(now) against
+        :data:`ADAPTIVE_SLOPE_MS` earlier). Before any cycle completes: mu_tau and the nominal A.
+        Returns ``tau_ms, amplitude, shape_n, baseline_ms, baseline, drift_per_ms, a_now,
+        rising``.
+        """
+        fld, start, length = observed.completed_cycles()
+        fld, start, length = (v[-ADAPTIVE_WINDOW:] for v in (fld, start, length))
+        tau = float(length.mean()) if length.size else 1000.0 * self.mean_period_s
+        amp = self.nominal_amplitude
+        if length.size:
+            frac = (np.arange(ADAPTIVE_SAMPLES) + 0.5) / ADAPTIVE_SAMPLES
+            rises = [float(observed.amplitude_at(int(f), s0 + frac * ln).max()
+                           - observed.amplitude_at(int(f), np.array([s0]))[0])
+                     for f, s0, ln in zip(fld, start, length, strict=True)]
+            amp = max(float(np.mean(rises)), 1e-3)
+        est = {"tau_ms": tau, "amplitude": amp, "shape_n": float(self.nominal_shape_n),
+               "baseline_ms": 0.0, "baseline": 0.0, "drift_per_ms": 0.0, "a_now": 0.0,
+               "rising": 1.0}
+        now = observed.now_ms
+        if now > 0.0:
+            c0 = observed.current_cycle_start_ms()
+            b0 = float(observed.amplitude_at(observed.field, np.array([c0]))[0])
+            here = start[fld == observed.field]
+            here = here[here < c0]
+            drift = 0.0
+            if here.size:
+                b_prev = float(observed.amplitude_at(observed.field, here[-1:])[0])
+                drift = (b0 - b_prev) / (c0 - float(here[-1]))
+            back = max(now - ADAPTIVE_SLOPE_MS, 0.0)
+            a_now, a_back = observed.amplitude_at(observed.field, np.array([now, back]))
+            est.update(baseline_ms=c0, baseline=b0, drift_per_ms=drift, a_now=float(a_now),
+                       rising=float(a_now > a_back))
+        return est
+
+    def _predict_adaptive(self, observed: ObservedBreathing, spot_field: np.ndarray,
+                          t: np.ndarray) -> np.ndarray:
+        """Phases from :meth:`adaptive_estimate`: the controller inverts a(now) = baseline +
+        A sin^(2n)(theta) on the half it sees, then advances theta at the estimated period;
+        fields not yet started begin a cycle at their t = 0 on a zero baseline."""
+        est = self.adaptive_estimate(observed)
+        tau, amp, n = est["tau_ms"], est["amplitude"], int(est["shape_n"])
+        out = np.empty(t.shape, dtype=np.int8)
+        here = spot_field == observed.field
+        now = observed.now_ms
+        if now > 0.0:
+            def baseline(tt):
+                return est["baseline"] + est["drift_per_ms"] * (np.asarray(tt) - est["baseline_ms"])
+            r = np.clip((est["a_now"] - float(baseline(now))) / amp, 0.0, 1.0)
+            theta = float(np.arcsin(r ** (1.0 / (2 * n))))
+            if not est["rising"]:
+                theta = np.pi - theta
+            angle = theta + np.pi * (t[here] - now) / tau
+            wrapped = np.mod(angle, np.pi)
+            a = baseline(t[here]) + amp * np.sin(wrapped) ** (2 * n)
+            out[here] = phase_of(a, wrapped < 0.5 * np.pi)
+        else:
+            out[here] = predict_phases_new_field(t[here], amp, n, tau)
+        if np.any(~here):
             out[~here] = predict_phases_new_field(t[~here], amp, n, tau)
         return out

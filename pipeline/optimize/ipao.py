@@ -19,6 +19,7 @@ from ..core.store import SpotTable
 from ..dose.products import PhaseStack
 from ..model.delivery import (
     Delivery,
+    SpotTiming,
     field_end_ms,
     layer_slices,
     spot_end_ms,
@@ -29,6 +30,10 @@ from ..model.motion import N_PHASES, BreathingScenario, FieldBreathing, Predicto
 from .layer import solve_layer
 
 HORIZONS = ("layer", "two-layers", "field")
+#: How the controller times the spots it plans for under delivery-time uncertainty
+#: (docs/method.md §5.1): the nominal model from the end of the last delivered spot, or from the
+#: true start of the next layer, measured when its energy switch ends.
+CLOCKS = ("nominal", "retime")
 REST_DOSE = ("predicted", "occupancy")
 
 
@@ -65,6 +70,12 @@ class IpaoSettings:
         every other layer (to measure what the planned first layer costs).
     incremental : bool
         Update the predicted rest dose instead of recomputing it (the same result, faster).
+    clock : ``"nominal"`` | ``"retime"``
+        Under delivery-time uncertainty (docs/method.md §5.1) the controller always knows the
+        true time now (the end of the last delivered spot) and times every spot it plans for
+        with the nominal model; ``nominal`` also assumes the nominal energy switch before the
+        next layer, ``retime`` takes the true start of the next layer (a controller that
+        re-times its prediction when the switch ends). No effect with nominal timing.
     """
 
     solver: str = "newton"
@@ -77,6 +88,7 @@ class IpaoSettings:
     phase_occupancy: np.ndarray | None = None
     first_layer: str = "planned"
     incremental: bool = True
+    clock: str = "nominal"
     record_problems: bool = False
     problems: list = field(default_factory=list)
 
@@ -87,6 +99,8 @@ class IpaoSettings:
             raise IpaoError(f"unknown IPAO rest dose '{self.rest_dose}' (known: {', '.join(REST_DOSE)})")
         if self.first_layer not in ("planned", "reoptimized"):
             raise IpaoError(f"unknown first_layer '{self.first_layer}' (known: planned, reoptimized)")
+        if self.clock not in CLOCKS:
+            raise IpaoError(f"unknown IPAO clock '{self.clock}' (known: {', '.join(CLOCKS)})")
         if self.rest_dose == "occupancy" and self.phase_occupancy is None:
             raise IpaoError("rest_dose = 'occupancy' needs the phase occupancy")
 
@@ -98,7 +112,7 @@ class IpaoSettings:
 
 def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
              scenario: BreathingScenario, timing: DeliveryTimeModel, settings: IpaoSettings,
-             plan_spots: np.ndarray | None = None) -> Delivery:
+             plan_spots: np.ndarray | None = None, true: SpotTiming | None = None) -> Delivery:
     """Deliver with per-layer re-optimization (the IPAO receding-horizon controller).
 
     At each re-optimization point (after the last spot of a layer, before the next) the
@@ -126,6 +140,10 @@ def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
         The plan's spot set (spot filtering, docs/method.md §7.1.1): only these spots are
         re-optimized, delivered and timed; every other spot keeps weight 0, start time NaN and
         phase -1 in the returned record. Default: every spot of ``spots``.
+    true : SpotTiming, optional
+        The scenario's true delivery timing of every spot of ``spots`` (docs/method.md §5.1):
+        the layers are delivered at these times; the controller plans with the nominal model
+        (``settings.clock``). Default: the nominal model is the truth.
     """
     if plan_spots is not None:
         # run on the plan's spots, then put the record back on the grid
@@ -133,7 +151,7 @@ def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
         sub = SpotTable(spots.field[g], spots.layer[g], spots.energy_mev[g], spots.y_cm[g],
                         spots.z_cm[g])
         dl = _run(stack, sub, objset, np.asarray(planned, dtype=np.float64)[g], scenario,
-                  timing, settings, g)
+                  timing, settings, g, None if true is None else true.take(g))
         n = spots.field.size
         w = np.zeros(n)
         w[g] = dl.weights
@@ -143,14 +161,15 @@ def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
         ph[g] = dl.phases
         return Delivery(dl.dose, w, start, ph, dl.field_duration_ms, dl.layers)
     return _run(stack, spots, objset, planned, scenario, timing, settings,
-                np.arange(spots.field.size))
+                np.arange(spots.field.size), true)
 
 
 def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
          scenario: BreathingScenario, timing: DeliveryTimeModel, settings: IpaoSettings,
-         g: np.ndarray) -> Delivery:
+         g: np.ndarray, true: SpotTiming | None = None) -> Delivery:
     """:func:`run_ipao` on the delivered spots ``spots``; ``g`` maps their index to the
-    stack's columns (the identity without spot filtering)."""
+    stack's columns (the identity without spot filtering); ``true`` their true timing."""
+    scale = None if true is None else true.alpha_scale
     predictor = settings.predictor
     x = np.array(planned, dtype=np.float64)
     n = x.size
@@ -163,6 +182,7 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
                            "signal_correct", "weight_change", "phase_off_1", "phase_off_2",
                            "phase_off_3plus", "wrong_half", "solve_ms")}
     t_next = 0.0  # start time of the next layer's first spot in its field
+    t_next_planned = 0.0  # the same as the controller expects it (differs with true timing)
     predicted_dose = None
     predicted_phase = None
     occupancy_rest = None  # expected dose of the spots beyond the horizon (rest_dose="occupancy")
@@ -170,15 +190,16 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
     for li, sl in enumerate(slices):
         f = int(spots.field[sl.start])
         if li > 0 and spots.field[sl.start] != spots.field[sl.start - 1]:
-            t_next = 0.0  # a new field starts at a fresh cycle
+            t_next = t_next_planned = 0.0  # a new field starts at a fresh cycle
         replan = li > 0 or settings.first_layer == "reoptimized"
         if replan:
             # the controller's view: now = end of the last delivered spot's irradiation
             prev = sl.start - 1
             same_field = li > 0 and int(spots.field[prev]) == f
-            now = spot_end_ms(start[prev], x[prev], timing) if same_field else 0.0
+            now = (spot_end_ms(start[prev], x[prev], timing, None if scale is None else scale[prev])
+                   if same_field else 0.0)
             rest = np.arange(sl.start, n)
-            t_pred = _times_from(spots, x, rest, t_next, timing)
+            t_pred = _times_from(spots, x, rest, t_next_planned, timing)
             s_pred = predictor.predict(predictor.observe(scenario, f, now, field_end), spots.field[rest],
                                        t_pred)
             m = sl.stop - sl.start
@@ -247,7 +268,7 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
             signal_right = float(np.mean(scenario.phase_at(spots.field[sl], t_pred[:m]) == predicted_layer))
         # deliver layer li with the current weights at true times and true phases
         idx = np.arange(sl.start, sl.stop)
-        start[sl] = _times_from(spots, x, idx, t_next, timing)
+        start[sl] = _times_from(spots, x, idx, t_next, timing, true)
         phases[sl] = scenario.phase_at(spots.field[sl], start[sl])
         stack.dose(phases[sl], x[sl], spots=g[idx], out=delivered)
         if replan:
@@ -261,15 +282,22 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
                 rec[k].append(v)
             rec["solve_ms"].append(1000.0 * wall)
         last = sl.stop - 1
-        end_last = spot_end_ms(start[last], x[last], timing)
+        end_last = spot_end_ms(start[last], x[last], timing, None if scale is None else scale[last])
         field_end[f] = end_last
         if last + 1 < n:
             # beam off until the next layer's first spot: beta + gamma, the delivery model's
             # own formula (a new field resets the clock at the top of the loop)
-            t_next = end_last + float(transition_ms(spots.y_cm[last:last + 2],
-                                                    spots.z_cm[last:last + 2], [True], timing)[0])
+            t_next = end_last + float(transition_ms(
+                spots.y_cm[last:last + 2], spots.z_cm[last:last + 2], [True], timing,
+                None if true is None else true.switch_ms[last:last + 1])[0])
+            if true is None or settings.clock == "retime":
+                t_next_planned = t_next
+            else:  # the controller expects the nominal energy switch
+                t_next_planned = end_last + float(transition_ms(
+                    spots.y_cm[last:last + 2], spots.z_cm[last:last + 2], [True], timing)[0])
     layers = {k: np.asarray(v) for k, v in rec.items()}
-    return Delivery(delivered, x, start, phases, field_end_ms(start, x, spots.field, timing), layers)
+    return Delivery(delivered, x, start, phases, field_end_ms(start, x, spots.field, timing, true),
+                    layers)
 
 
 def phase_errors(predicted: np.ndarray, true: np.ndarray) -> dict[str, float]:
@@ -326,14 +354,15 @@ def _horizon_stop(slices: list[slice], li: int, field: np.ndarray, horizon: str)
 
 
 def _times_from(spots: SpotTable, x: np.ndarray, idx: np.ndarray, t_first: float,
-                timing: DeliveryTimeModel) -> np.ndarray:
+                timing: DeliveryTimeModel, true: SpotTiming | None = None) -> np.ndarray:
     """Start times of spots ``idx`` (contiguous, delivery order) from weights ``x``.
 
     The first spot of ``idx`` starts at ``t_first`` (ms in its field); spots of later fields
-    start their own clock at 0.
+    start their own clock at 0. ``true``: the true timing of all of ``spots`` (else nominal).
     """
     field = spots.field[idx]
-    t = spot_start_times(x[idx], field, spots.layer[idx], spots.y_cm[idx], spots.z_cm[idx], timing)
+    t = spot_start_times(x[idx], field, spots.layer[idx], spots.y_cm[idx], spots.z_cm[idx], timing,
+                         None if true is None else true.take(idx))
     t[field == field[0]] += t_first
     return t
 
