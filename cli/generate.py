@@ -25,6 +25,10 @@ def generate(
         1.0, "--motion-scale",
         help="Scale the phantom's calibrated breathing motion by FACTOR (ablation on interplay "
              "strength); writes <phantom>-m<FACTOR>.h5 and records the factor in provenance."),
+    extra_amplitudes: str = typer.Option(
+        "", "--extra-amplitudes",
+        help="Comma-separated amplitudes beyond end-inhale (> 0.9, e.g. 1.15,1.3): extra phases "
+             "deformed to them, stored as extra dose matrices for --motion irregular/recorded."),
 ) -> None:
     """Build matched 4D thorax phantoms, their plans and 10 dose-influence matrices each.
 
@@ -39,6 +43,13 @@ def generate(
 
     if not (math.isfinite(motion_scale) and 0.0 <= motion_scale <= 3.0):
         raise IpaoError(f"--motion-scale must be a number in [0, 3], got {motion_scale}")
+    from ipao.dose.generate import check_extra_amplitudes
+    try:
+        extras = [float(v) for v in extra_amplitudes.split(",") if v.strip()]
+    except ValueError:
+        raise IpaoError(f"--extra-amplitudes {extra_amplitudes!r} is not a comma-separated list of "
+                        "numbers") from None
+    extras = check_extra_amplitudes(extras)
     out = out if out is not None else output_data_dir()
     suffix = "" if motion_scale == 1.0 else f"-m{motion_scale:g}"
     names = ["P101", "P111", "P114"] if phantom == "all" else [phantom]
@@ -69,7 +80,7 @@ def generate(
     for cfg in configs:
         fig = figures / cfg.name / f"phantom{suffix}.png"
         path, report = generate_phantom(cfg, out, progress=not quiet, figure_path=fig, beam_model=bm,
-                                        motion_factor=motion_scale)
+                                        motion_factor=motion_scale, extra_amplitudes=extras)
         typer.echo(report.format_report())
         typer.echo(f"  picture {fig}")
         if not all(m.ok for m in report.matches):

@@ -30,6 +30,7 @@ from ipao.model.motion import (
     Predictor,
     RecordedScenarios,
     nominal_scenario,
+    phase_of,
     read_motion_trace,
 )
 from ipao.optimize.ipao import experiment_ipao_settings, run_ipao
@@ -318,3 +319,85 @@ def test_cli_bad_model_options_exit_2(tiny_planned, tmp_path, args, message):
     assert r.returncode == 2, r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and message in lines[0], r.stderr
+
+
+# ---- extra-amplitude anatomy (docs/method.md §3.7, docs/data-format.md) ----------------------
+
+
+def test_extra_amplitude_phases_deform_monotonically_beyond_phase_0():
+    from ipao.core.config import load_phantom_config
+    from ipao.model.phantom import build_phantom
+
+    base = build_phantom(load_phantom_config("tiny"))
+    ph = dataclasses.replace(base, extra_amplitudes=(1.15, 1.3), _cache={})
+    # material points of the mobile tissue (lungs, tumour): every phase moves them further
+    # inferiorly (-z) than the last, from end-exhale to end-inhale and beyond it
+    X = base.from_phase(base.grid.centres(np.flatnonzero(base.roi_masks(0)["CTV"].ravel())), 0)
+    z = [ph.to_phase(X, s)[:, 2].mean() for s in (5, 0, 10, 11)]
+    assert z[0] > z[1] > z[2] > z[3]
+    # the inferior shift is linear in the amplitude: u_z = -a M S (docs/method.md §2.3)
+    uz = [ph.to_phase(X, s)[:, 2] - X[:, 2] for s in (0, 10, 11)]
+    np.testing.assert_allclose(uz[1], uz[0] * 1.15 / 0.9, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(uz[2], uz[0] * 1.3 / 0.9, rtol=1e-6, atol=1e-9)
+    # the CTV itself: its centroid keeps moving down; the 10 phases are those of the phantom
+    c = [ph.ctv_centroid_cm(s)[2] for s in (0, 10, 11)]
+    assert c[0] > c[1] > c[2]
+    np.testing.assert_array_equal(ph.density(3), base.density(3))
+
+
+def test_phase_binning_beyond_the_4dct():
+    a = np.array([-0.2, 0.95, 1.02, 1.03, 1.22, 1.23, 1.6])
+    falling = np.zeros(a.size, dtype=bool)
+    # without extra phases: nearest phase (clipped): end-exhale below 0, end-inhale above 0.8
+    np.testing.assert_array_equal(phase_of(a, falling), [4, 0, 0, 0, 0, 0, 0])
+    # extra phases 10 (1.15) and 11 (1.3): edges midway, 1.025 and 1.225, on either half
+    np.testing.assert_array_equal(phase_of(a, falling, (1.15, 1.3)), [4, 0, 0, 10, 10, 11, 11])
+    np.testing.assert_array_equal(phase_of(a, ~falling, (1.15, 1.3)), [5, 9, 9, 10, 10, 11, 11])
+
+
+def test_extra_dose_store_round_trip_and_older_files(tmp_path):
+    import scipy.sparse as sp
+
+    from ipao.core.errors import StoreError
+    from ipao.core.store import read_extra_dose, write_spot_data
+
+    data = make_spot_data()
+    old = write_spot_data(tmp_path / "old.h5", data)
+    assert read_extra_dose(old) == ((), [])
+    mats = [sp.csc_array(m * 1.5) for m in data.dose_influence[:2]]
+    new = write_spot_data(tmp_path / "new.h5", data, extra_dose=((1.15, 1.3), mats))
+    amps, got = read_extra_dose(new)
+    assert amps == (1.15, 1.3)
+    for m, g in zip(mats, got, strict=True):
+        np.testing.assert_array_equal(m.toarray(), g.toarray())
+    assert read_spot_data(new).n_phases == 10   # the study's reader sees the 10 phases only
+    with pytest.raises(StoreError, match="increase strictly"):
+        write_spot_data(tmp_path / "bad.h5", data, extra_dose=((1.3, 1.15), mats))
+
+
+def test_replay_maps_high_amplitudes_to_the_extra_phases():
+    import scipy.sparse as sp
+
+    data = make_spot_data(n_layers=6)
+    s = data.spots
+    w = _weights(len(s))
+    extra = [sp.csc_array(data.dose_influence[0] * 2.0), sp.csc_array(data.dose_influence[0] * 3.0)]
+    stack = PhaseStack(list(data.dose_influence) + extra)
+    fb = FieldBreathing(np.full(60, 1.3), np.full(60, 3700.0), np.full(60, 1))
+    scen = dataclasses.replace(nominal_scenario(3.7, np.array([1.0]), CFG.breathing), fields=(fb,),
+                               extra_amplitudes=(1.15, 1.3))
+    dl = replay(stack, s, w, scen, CFG.timing)
+    assert {10, 11} <= set(np.unique(dl.phases).tolist())
+    want = sum(sp.csc_array(stack.phase_matrix(int(p)))[:, [k]].toarray().ravel() * w[k]
+               for k, p in enumerate(dl.phases))
+    np.testing.assert_allclose(dl.dose, want, rtol=1e-6, atol=1e-12)
+
+
+def test_generate_bad_extra_amplitudes_exit_2(tmp_path):
+    for bad, message in (("0.5", "not in (0.9, 3]"), ("1.2,x", "not a comma-separated list"),
+                         ("1.2,1.2", "given twice")):
+        r = subprocess.run([*IPAO, "generate", "--phantom", "tiny", "-o", str(tmp_path),
+                            "--extra-amplitudes", bad], capture_output=True, text=True)
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert r.returncode == 2 and len(lines) == 1 and message in lines[0], r.stderr
+        assert not list(tmp_path.glob("*.h5"))

@@ -145,13 +145,17 @@ def _write_attrs(obj, attrs: dict[str, Any]) -> None:
         obj.attrs[k] = v
 
 
-def write_spot_data(path: str | Path, data: SpotData, compression: str | None = None) -> Path:
+def write_spot_data(path: str | Path, data: SpotData, compression: str | None = None,
+                    extra_dose: tuple | None = None) -> Path:
     """Write ``data`` to ``path`` atomically in the documented layout; returns the path.
 
     The data are validated first (same checks as reading), so an inconsistent object never
-    reaches the disk.
+    reaches the disk. ``extra_dose``: ``(amplitudes, matrices)`` of the extra-amplitude phases
+    (docs/data-format.md, ``/dose_extra``; read with :func:`read_extra_dose`).
     """
     validate_spot_data(data, str(path))
+    if extra_dose is not None:
+        _check_extra_dose(extra_dose, data, str(path))
     path = Path(path)
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as h5:
         h5.attrs["format"] = FORMAT_NAME
@@ -196,8 +200,68 @@ def write_spot_data(path: str | Path, data: SpotData, compression: str | None = 
             pg.create_dataset("data", data=mat.data.astype(np.float32), compression=compression)
             pg.create_dataset("indices", data=mat.indices.astype(np.int32), compression=compression)
             pg.create_dataset("indptr", data=mat.indptr.astype(np.int64))
+        if extra_dose is not None and len(extra_dose[0]):
+            amps, mats = extra_dose
+            xg = h5.create_group(EXTRA_DOSE_GROUP)
+            xg.attrs["amplitudes"] = np.asarray(amps, dtype=np.float64)
+            xg.attrs["half"] = "falling"
+            xg.attrs["unit"] = "Gy/MU"
+            for j, (amp, mat) in enumerate(zip(amps, mats, strict=True)):
+                mat = sp.csc_array(mat)
+                pg = xg.create_group(f"amp_{j:02d}")
+                pg.attrs["shape"] = np.asarray(mat.shape, dtype=np.int64)
+                pg.attrs["amplitude"] = float(amp)
+                pg.create_dataset("data", data=mat.data.astype(np.float32), compression=compression)
+                pg.create_dataset("indices", data=mat.indices.astype(np.int32), compression=compression)
+                pg.create_dataset("indptr", data=mat.indptr.astype(np.int64))
         h5.create_group("plans")
     return path
+
+
+#: HDF5 group of the extra-amplitude dose matrices (additive: files without it have none).
+EXTRA_DOSE_GROUP = "dose_extra"
+#: Most extra amplitudes a file may hold.
+MAX_EXTRA_AMPLITUDES = 8
+
+
+def _check_extra_dose(extra_dose, data: SpotData, src: str) -> None:
+    amps, mats = extra_dose
+    amps = np.asarray(amps, dtype=float)
+    if amps.ndim != 1 or amps.size != len(mats) or amps.size > MAX_EXTRA_AMPLITUDES:
+        raise StoreError(f"{src}: extra dose: {amps.size} amplitudes for {len(mats)} matrices "
+                         f"(at most {MAX_EXTRA_AMPLITUDES})")
+    if amps.size and (not np.all(np.isfinite(amps)) or amps[0] <= 0.9 or np.any(np.diff(amps) <= 0)):
+        raise StoreError(f"{src}: extra amplitudes must increase strictly from above 0.9 (phase 0)")
+    for m in mats:
+        if tuple(m.shape) != (data.n_voxels, data.n_spots):
+            raise StoreError(f"{src}: an extra dose matrix has shape {tuple(m.shape)}, expected "
+                             f"({data.n_voxels}, {data.n_spots})")
+
+
+def read_extra_dose(path: str | Path, matrices: bool = True) -> tuple[tuple[float, ...], list]:
+    """The extra-amplitude phases of a spot file: ``(amplitudes, matrices)``.
+
+    Phase ``N_PHASES + j`` is the anatomy at ``amplitudes[j]`` (beyond phase 0, end-inhale;
+    docs/method.md §3.7). Files without ``/dose_extra`` (all older ones) give ``((), [])``.
+    ``matrices=False`` reads the amplitudes only.
+    """
+    src = str(path)
+    with open_h5(path) as h5:
+        if EXTRA_DOSE_GROUP not in h5:
+            return (), []
+        g = _group(h5, EXTRA_DOSE_GROUP, src)
+        amps = typed_attr(g, "amplitudes", src, EXTRA_DOSE_GROUP, "float", None)
+        amps = tuple(float(a) for a in np.atleast_1d(amps))
+        if len(amps) > MAX_EXTRA_AMPLITUDES or (amps and (amps[0] <= 0.9 or np.any(np.diff(amps) <= 0))):
+            raise StoreError(f"{src}: '/{EXTRA_DOSE_GROUP}' amplitudes {amps} must increase strictly "
+                             f"from above 0.9 (at most {MAX_EXTRA_AMPLITUDES})")
+        if not matrices:
+            return amps, []
+        n_vox = int(_dataset(h5, "voxels/index", src, 1, "int").size)
+        n_spots = int(_dataset(h5, "spots/field", src, 1, "int").size)
+        mats = [_read_matrix(h5, j, n_vox, n_spots, src, key=f"{EXTRA_DOSE_GROUP}/amp_{j:02d}")
+                for j in range(len(amps))]
+        return amps, mats
 
 
 def plans_dir(path: str | Path) -> Path:
@@ -486,8 +550,9 @@ def _attr(obj, key: str, src: str, where: str):
     return obj.attrs[key]
 
 
-def _read_matrix(h5: h5py.File, phase: int, n_vox: int, n_spots: int, src: str) -> sp.csc_array:
-    key = f"dose/phase_{phase:02d}"
+def _read_matrix(h5: h5py.File, phase: int, n_vox: int, n_spots: int, src: str,
+                 key: str | None = None) -> sp.csc_array:
+    key = key or f"dose/phase_{phase:02d}"
     g = _group(h5, key, src)
     shape = tuple(typed_attr(g, "shape", src, key, "int", (2,), lo=0).tolist())
     if shape != (n_vox, n_spots):

@@ -193,7 +193,8 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
                      progress: bool = True, figure_path: str | Path | None = None,
                      reference_phase: int | None = None, beam_model=None,
                      rel_cutoff: float | None = None, motion_factor: float = 1.0,
-                     oar_check: bool = True) -> tuple[Path, GenerateReport]:
+                     oar_check: bool = True,
+                     extra_amplitudes: tuple[float, ...] = ()) -> tuple[Path, GenerateReport]:
     """Build a phantom and its plan, compute the 10 per-phase dose-influence matrices and write
     ``<out_dir>/<name>.h5``.
 
@@ -211,6 +212,9 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
         the output is ``<name>-m<factor>.h5`` when it is not 1
     oar_check : compute heart and esophagus D2 of the uniform-start plan in the nominal
         scenario (docs/method.md §2.4), shown in the report
+    extra_amplitudes : amplitudes beyond phase 0 (> 0.9, increasing) of extra phases: the
+        phantom deformed to each (falling half), its dose matrix stored in ``/dose_extra``
+        (docs/method.md §3.7); the 10 phases are computed exactly as without them
 
     Returns
     -------
@@ -223,6 +227,7 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
     from ..dose import load_default_beam_model, rsp_from_density
 
     t0 = time.perf_counter()
+    extra_amplitudes = check_extra_amplitudes(extra_amplitudes)
     rel_cutoff = DEFAULT_REL_CUTOFF if rel_cutoff is None else float(rel_cutoff)
     cfg = name_or_cfg if isinstance(name_or_cfg, PhantomConfig) else load_phantom_config(name_or_cfg)
     bm = beam_model if beam_model is not None else load_default_beam_model()
@@ -250,6 +255,7 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
         bar.set_postfix(nnz=f"{mat.nnz:,d}")
         bar.update(1)
     bar.close()
+    extra = _extra_phase_matrices(phantom, plan, voxel_index, bm, rel_cutoff, extra_amplitudes)
 
     prov = {"stage": "generate", "phantom": cfg.name, "phantom_config": str(cfg.source),
             "phantom_config_hash": config_hash(cfg), "beam_model": str(bm.name),
@@ -279,7 +285,9 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
             data.provenance[f"uniform_start_nominal_d2_percent_{k.lower()}"] = float(v)
     stem = cfg.name if factor == 1.0 else f"{cfg.name}-m{factor:g}"
     out = Path(out_dir) / f"{stem}.h5"
-    path = write_spot_data(out, data)
+    if extra_amplitudes:
+        data.provenance["extra_amplitudes"] = ",".join(f"{a:g}" for a in extra_amplitudes)
+    path = write_spot_data(out, data, extra_dose=(extra_amplitudes, extra) if extra_amplitudes else None)
     report.path = Path(path)
     report.file_bytes = Path(path).stat().st_size
     if figure_path is not None:
@@ -287,3 +295,48 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
         plot_phantom(phantom, plan, figure_path)
     report.total_seconds = time.perf_counter() - t0
     return Path(path), report
+
+
+def check_extra_amplitudes(values) -> tuple[float, ...]:
+    """Extra amplitudes as a sorted tuple; one-line :class:`IpaoError` unless every value is
+    finite, above phase 0's 0.9 and at most 3, without repeats, at most
+    :data:`ipao.core.store.MAX_EXTRA_AMPLITUDES` of them."""
+    from ..core.errors import IpaoError
+    from ..core.store import MAX_EXTRA_AMPLITUDES
+
+    amps = tuple(sorted(float(v) for v in values))
+    if len(amps) > MAX_EXTRA_AMPLITUDES:
+        raise IpaoError(f"--extra-amplitudes: at most {MAX_EXTRA_AMPLITUDES} values, got {len(amps)}")
+    for a in amps:
+        if not np.isfinite(a) or a <= 0.9 or a > 3.0:
+            raise IpaoError(f"--extra-amplitudes: {a:g} is not in (0.9, 3] (beyond phase 0's "
+                            "amplitude 0.9, end-inhale)")
+    if len(set(amps)) != len(amps):
+        raise IpaoError("--extra-amplitudes: a value is given twice")
+    return amps
+
+
+def _extra_phase_matrices(phantom: Phantom, plan: PlanGeometry, voxel_index: np.ndarray,
+                          beam_model, rel_cutoff: float, amplitudes: tuple[float, ...]) -> list:
+    """Dose matrices (mapped to the reference phase) of the phantom deformed to each extra
+    amplitude (docs/method.md §3.7). A copy of the phantom holds the amplitudes, so the 10
+    phases of ``phantom`` stay exactly as they are; the deformation must stay invertible."""
+    import dataclasses
+
+    from ..core.errors import IpaoError
+    from ..dose import rsp_from_density
+
+    if not amplitudes:
+        return []
+    extended = dataclasses.replace(phantom, extra_amplitudes=tuple(amplitudes), _cache={})
+    x = extended.grid.centres(extended._base()["support"])
+    out = []
+    for j, a in enumerate(amplitudes):
+        det = float(extended.deformation.jacobian(x, a, False).min(initial=1.0))
+        if det <= 0.05:
+            raise IpaoError(f"--extra-amplitudes: at amplitude {a:g} the deformation folds the "
+                            f"anatomy (smallest det grad phi {det:.3f} <= 0.05); use a smaller amplitude")
+        s = N_PHASES + j
+        out.append(phase_matrix(extended, plan, s, voxel_index, beam_model,
+                                rsp=rsp_from_density(extended.density(s)), rel_cutoff=rel_cutoff))
+    return out

@@ -198,9 +198,12 @@ _MODELS: tuple[tuple, tuple] | None = None
 
 
 def _beyond_models(spec: RunSpec, ctx: WorkerContext) -> tuple:
-    """``(scenarios, timing_sampler)`` of ``spec``: the motion source of sampled scenarios
-    (None = the study's sampler) and the true-timing sampler (None = nominal timing)."""
+    """``(scenarios, timing_sampler, stack, extra_amplitudes)`` of ``spec``: the motion source
+    of sampled scenarios (None = the study's sampler), the true-timing sampler (None = nominal
+    timing), and the phase stack with the file's extra-amplitude phases after the 10 (motion
+    other than the study's only; else ``ctx.stack`` and ())."""
     global _MODELS
+    from ..core.store import read_extra_dose
     from ..model.delivery import TimingSampler
     from ..model.motion import IrregularSampler, RecordedScenarios, read_motion_trace
 
@@ -219,7 +222,13 @@ def _beyond_models(spec: RunSpec, ctx: WorkerContext) -> tuple:
                                    cfg.breathing.nominal_shape_n)
     timing = (TimingSampler(cfg.timing_uncertainty, cfg.timing.energy_switch_ms, data.name)
               if spec.timing == "uncertain" else None)
-    _MODELS = (key, (source, timing))
+    stack, extra = ctx.stack, ()
+    if spec.motion != "study":
+        _MODELS = None  # free a previous extended stack first
+        extra, mats = read_extra_dose(spec.spot_file)
+        if extra:  # a second stack of all 10 + k phases (memory: the matrices once more)
+            stack = PhaseStack([ctx.stack.phase_matrix(p) for p in range(ctx.stack.n_phases)] + mats)
+    _MODELS = (key, (source, timing, stack, tuple(extra)))
     return _MODELS[1]
 
 
@@ -231,18 +240,22 @@ def evaluate_chunk(task: tuple[RunSpec, tuple[int, ...]]) -> dict[str, np.ndarra
     spec, indices = task
     ctx = load_context(spec)
     data, stack, cfg = ctx.data, ctx.stack, ctx.cfg
+    source, timing_sampler, stack, extra = _beyond_models(spec, ctx)
     if spec.variant is None:
         predictor = Predictor(spec.predictor, data.mean_period_s)
     else:
         predictor = Predictor(spec.variant.predictor, data.mean_period_s, spec.variant.future_cycles,
                               cfg.breathing.amplitude_mean, cfg.breathing.nominal_shape_n)
+    if extra:
+        predictor = dataclasses.replace(predictor, extra_amplitudes=extra)
     rows: dict[str, list] = {k: [] for k in ["scenario", "method", *metric_columns(),
                                              "delivery_time_s", "objective"]}
     dvhs, layers, timings, cycles = [], {}, {}, {}
-    source, timing_sampler = _beyond_models(spec, ctx)
     for index in indices:
         # the nominal scenario (-1) keeps the nominal breathing and timing under every model
         scen = ctx.scenario(index) if source is None or index < 0 else source.scenario(index, ctx.cover_ms)
+        if extra:
+            scen = dataclasses.replace(scen, extra_amplitudes=extra)
         true = None if timing_sampler is None or index < 0 else timing_sampler.draw(index, data.spots)
         for method in spec.methods:
             if method == "ipao":
@@ -507,6 +520,9 @@ def _beyond_manifest(spot_file: str, meta, cfg: ExperimentConfig, motion: str, t
         raise IpaoError("--motion recorded needs --motion-trace FILE, and --motion-trace needs "
                         "--motion recorded")
     out: dict = {}
+    if motion != "study":
+        from ..core.store import read_extra_dose
+        extra = read_extra_dose(spot_file, matrices=False)[0]
     if motion == "irregular":
         irr = cfg.motion.irregular
         motion_cm = irr.motion_cm
@@ -520,7 +536,8 @@ def _beyond_manifest(spot_file: str, meta, cfg: ExperimentConfig, motion: str, t
         if irr.drift_cm_per_min > 0.0 and motion_cm <= 0.0:
             raise IpaoError(f"{spot_file}: phantom '{meta.name}' has no patient table with its motion; "
                             "set motion.irregular.motion_cm (cm at amplitude 1) for the drift")
-        out["motion"] = {"model": "irregular", **dataclasses.asdict(irr), "motion_cm": motion_cm}
+        out["motion"] = {"model": "irregular", **dataclasses.asdict(irr), "motion_cm": motion_cm,
+                         "extra_amplitudes": list(extra)}
     elif motion == "recorded":
         traces = read_motion_trace(motion_trace)
         source = RecordedScenarios(traces, cfg.motion.recorded.scenario_offset_s, str(motion_trace))
@@ -530,7 +547,7 @@ def _beyond_manifest(spot_file: str, meta, cfg: ExperimentConfig, motion: str, t
             source.check(n_scenarios, scenario_cover_ms(meta.spots, stored, cfg.timing))
         digest = hashlib.sha256(Path(motion_trace).read_bytes()).hexdigest()[:16]
         out["motion"] = {"model": "recorded", "trace": str(motion_trace), "trace_sha256": digest,
-                         **dataclasses.asdict(cfg.motion.recorded)}
+                         **dataclasses.asdict(cfg.motion.recorded), "extra_amplitudes": list(extra)}
     if timing == "uncertain":
         out["timing"] = {"model": "uncertain", **dataclasses.asdict(cfg.timing_uncertainty),
                          "nominal_energy_switch_ms": cfg.timing.energy_switch_ms,

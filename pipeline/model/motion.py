@@ -53,18 +53,30 @@ def lujan(t_ms: np.ndarray, amplitude: float | np.ndarray, period_ms: float | np
     return amplitude * np.sin(np.pi * np.asarray(t_ms) / period_ms) ** (2 * np.asarray(shape_n))
 
 
-def phase_of(amplitude: np.ndarray, rising: np.ndarray) -> np.ndarray:
+def phase_of(amplitude: np.ndarray, rising: np.ndarray, extra: tuple = ()) -> np.ndarray:
     """Phase index 0-9 of amplitude samples by binning with hysteresis.
 
     Parameters
     ----------
     amplitude : array of float
-        Signal value a(t) (absolute, nominal A = 1).
+        Signal value a(t) (absolute, nominal A = 1). Values beyond the bins take the nearest
+        phase: above 1 the end-inhale phases 0/9, below 0 the end-exhale phases 4/5
+        (docs/method.md §3.7).
     rising : array of bool
         True on the rising half of the cycle (t < tau / 2), False on the falling half.
+    extra : tuple of float
+        Amplitudes of extra phases N_PHASES, N_PHASES + 1, ... beyond phase 0 (increasing;
+        ``ipao generate --extra-amplitudes``): an amplitude nearer to extra amplitude j than to
+        the amplitude below it (0.9 for the first) is in phase N_PHASES + j, on either half.
     """
     b = np.searchsorted(BIN_EDGES, np.asarray(amplitude), side="right")  # 0..4
-    return np.where(rising, 5 + b, 4 - b).astype(np.int8)
+    out = np.where(rising, 5 + b, 4 - b).astype(np.int8)
+    if extra:
+        a = np.asarray(amplitude)
+        centres = (AMPLITUDE_BINS[0], *extra)
+        for j in range(len(extra)):
+            out = np.where(a >= 0.5 * (centres[j] + centres[j + 1]), N_PHASES + j, out).astype(np.int8)
+    return out
 
 
 def truncated_normal(u: np.ndarray, mean: float, sd: float, k: float) -> np.ndarray:
@@ -145,10 +157,11 @@ class FieldBreathing:
         a = a + self.drift_per_ms * np.asarray(t_ms, dtype=float)
         return a, local < 0.5 * tau
 
-    def phase_at(self, t_ms: np.ndarray) -> np.ndarray:
-        """Phase index (0-9) at the given times, ms since the field's start."""
+    def phase_at(self, t_ms: np.ndarray, extra: tuple = ()) -> np.ndarray:
+        """Phase index (0-9, or an ``extra`` phase, :func:`phase_of`) at the given times, ms
+        since the field's start."""
         a, rising = self.state(t_ms)
-        return phase_of(a, rising)
+        return phase_of(a, rising, extra)
 
 
 @dataclass(frozen=True)
@@ -157,6 +170,8 @@ class BreathingScenario:
 
     fields: tuple[FieldBreathing, ...]
     index: int = -1  # scenario number (-1 = nominal)
+    #: Amplitudes of the extra phases the anatomy has (docs/method.md §3.7); () = the 10 phases.
+    extra_amplitudes: tuple = ()
 
     def phase_at(self, field: np.ndarray, t_ms: np.ndarray) -> np.ndarray:
         """True phase of spots of the given fields at their field-relative start times."""
@@ -165,7 +180,7 @@ class BreathingScenario:
         out = np.empty(t.shape, dtype=np.int8)
         for f in np.unique(field):
             sel = field == f
-            out[sel] = self.fields[int(f)].phase_at(t[sel])
+            out[sel] = self.fields[int(f)].phase_at(t[sel], self.extra_amplitudes)
         return out
 
     def cycle_table(self) -> dict[str, np.ndarray]:
@@ -492,9 +507,9 @@ class TraceBreathing:
         a = np.interp(t, self.time_ms, self.trace)
         return a, self.trace[seg + 1] > self.trace[seg]
 
-    def phase_at(self, t_ms: np.ndarray) -> np.ndarray:
+    def phase_at(self, t_ms: np.ndarray, extra: tuple = ()) -> np.ndarray:
         a, rising = self.state(t_ms)
-        return phase_of(a, rising)
+        return phase_of(a, rising, extra)
 
 
 class RecordedScenarios:
@@ -558,11 +573,12 @@ def nominal_scenario(mean_period_s: float, cover_ms: np.ndarray,
 # --------------------------------------------------------------------------------------------
 
 
-def _phases_from_angle(angle: np.ndarray, amplitude: float, shape_n: int) -> np.ndarray:
+def _phases_from_angle(angle: np.ndarray, amplitude: float, shape_n: int,
+                       extra: tuple = ()) -> np.ndarray:
     """Phases of a periodic signal A sin^(2n)(angle) with angle in radians (period pi)."""
     wrapped = np.mod(angle, np.pi)
     a = amplitude * np.sin(wrapped) ** (2 * shape_n)
-    return phase_of(a, wrapped < 0.5 * np.pi)
+    return phase_of(a, wrapped < 0.5 * np.pi, extra)
 
 
 class LookAheadError(RuntimeError):
@@ -613,7 +629,7 @@ class ObservedBreathing:
         if t.size and float(t.max()) > until:
             raise LookAheadError(f"asked for the signal at {float(t.max()):.1f} ms of field {field}, "
                                  f"observed only up to {until:.1f} ms")
-        return self.scenario.fields[field].phase_at(t)
+        return self.scenario.fields[field].phase_at(t, self.scenario.extra_amplitudes)
 
     def current_cycle(self) -> tuple[float, bool, float, int]:
         """``(a, rising, A, n)`` now: the current amplitude, the half of the cycle, and the
@@ -686,7 +702,8 @@ def current_angle(observed: ObservedBreathing) -> tuple[float, float, int]:
 
 
 def predict_phases_periodic(observed: ObservedBreathing, t_ms: np.ndarray,
-                            period_ms: float, later_cycles: tuple[float, int] | None = None) -> np.ndarray:
+                            period_ms: float, later_cycles: tuple[float, int] | None = None,
+                            extra: tuple = ()) -> np.ndarray:
     """The study's predictor on the current field, with an assumed period.
 
     From the current angle theta (see :func:`current_angle`) the controller finishes the cycle
@@ -703,21 +720,24 @@ def predict_phases_periodic(observed: ObservedBreathing, t_ms: np.ndarray,
     later_cycles : (A, n), optional
         Amplitude and shape assumed for the cycles after the current one (default: the current
         cycle's, as the study's predictor does).
+    extra : tuple of float
+        Extra-phase amplitudes of the anatomy (:func:`phase_of`).
     """
     theta, amp, n = current_angle(observed)
     angle = theta + np.pi * (np.asarray(t_ms, dtype=float) - observed.now_ms) / period_ms
     if later_cycles is None:
-        return _phases_from_angle(angle, amp, n)
-    out = _phases_from_angle(angle, amp, n)
+        return _phases_from_angle(angle, amp, n, extra)
+    out = _phases_from_angle(angle, amp, n, extra)
     later = angle >= np.pi
-    out[later] = _phases_from_angle(angle[later], *later_cycles)
+    out[later] = _phases_from_angle(angle[later], *later_cycles, extra)
     return out
 
 
 def predict_phases_new_field(t_ms: np.ndarray, amplitude: float, shape_n: int,
-                             period_ms: float) -> np.ndarray:
+                             period_ms: float, extra: tuple = ()) -> np.ndarray:
     """Predicted phases in a field not yet started: cycles from t = 0 with the given A, n, tau."""
-    return _phases_from_angle(np.pi * np.asarray(t_ms, dtype=float) / period_ms, amplitude, shape_n)
+    return _phases_from_angle(np.pi * np.asarray(t_ms, dtype=float) / period_ms, amplitude, shape_n,
+                              extra)
 
 
 PREDICTORS = ("study", "oracle", "adaptive-period", "adaptive")
@@ -753,6 +773,8 @@ class Predictor:
     future_cycles: str = "current"
     nominal_amplitude: float = 1.0
     nominal_shape_n: int = 2
+    #: Extra-phase amplitudes of the anatomy (docs/method.md §3.7): predicted phases use them.
+    extra_amplitudes: tuple = ()
 
     def __post_init__(self):
         from ..core.errors import IpaoError
@@ -798,20 +820,21 @@ class Predictor:
         tau = self.assumed_period_ms(observed)
         out = np.empty(t.shape, dtype=np.int8)
         here = spot_field == observed.field
+        x = self.extra_amplitudes
         if self.future_cycles == "nominal":
             later = (self.nominal_amplitude, self.nominal_shape_n)
             if observed.now_ms == 0.0 and observed.field > 0:
                 # the first layer of a new field: its first cycle has not been observed yet
-                out[:] = predict_phases_new_field(t, *later, tau)
+                out[:] = predict_phases_new_field(t, *later, tau, x)
                 return out
-            out[here] = predict_phases_periodic(observed, t[here], tau, later)
+            out[here] = predict_phases_periodic(observed, t[here], tau, later, x)
             if np.any(~here):
-                out[~here] = predict_phases_new_field(t[~here], *later, tau)
+                out[~here] = predict_phases_new_field(t[~here], *later, tau, x)
             return out
-        out[here] = predict_phases_periodic(observed, t[here], tau)
+        out[here] = predict_phases_periodic(observed, t[here], tau, extra=x)
         if np.any(~here):
             _, amp, n = current_angle(observed)
-            out[~here] = predict_phases_new_field(t[~here], amp, n, tau)
+            out[~here] = predict_phases_new_field(t[~here], amp, n, tau, x)
         return out
 
     def adaptive_estimate(self, observed: ObservedBreathing) -> dict[str, float]:
@@ -875,9 +898,9 @@ class Predictor:
             angle = theta + np.pi * (t[here] - now) / tau
             wrapped = np.mod(angle, np.pi)
             a = baseline(t[here]) + amp * np.sin(wrapped) ** (2 * n)
-            out[here] = phase_of(a, wrapped < 0.5 * np.pi)
+            out[here] = phase_of(a, wrapped < 0.5 * np.pi, self.extra_amplitudes)
         else:
-            out[here] = predict_phases_new_field(t[here], amp, n, tau)
+            out[here] = predict_phases_new_field(t[here], amp, n, tau, self.extra_amplitudes)
         if np.any(~here):
-            out[~here] = predict_phases_new_field(t[~here], amp, n, tau)
+            out[~here] = predict_phases_new_field(t[~here], amp, n, tau, self.extra_amplitudes)
         return out

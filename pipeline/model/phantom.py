@@ -405,6 +405,10 @@ class Phantom:
     calibration : dict
         What the build-time solves chose and reached (motion scale, tumour radius,
         measured CTV volume and motion, iterations).
+    extra_amplitudes : tuple of float
+        Amplitudes beyond phase 0's (end-inhale, 0.9) of the extra phases N_PHASES,
+        N_PHASES + 1, ... (``ipao generate --extra-amplitudes``, docs/method.md §3.7); each is
+        the phantom deformed to that amplitude on the falling half, as phase 0.
     """
 
     name: str
@@ -414,7 +418,15 @@ class Phantom:
     deformation: Any
     reference_phase: int = 0
     calibration: dict = field(default_factory=dict)
+    extra_amplitudes: tuple = ()
     _cache: dict = field(default_factory=dict, repr=False)
+
+    def phase_state(self, s: int) -> tuple[float, bool]:
+        """``(a, rising)`` of phase ``s``: :func:`phase_amplitude` for the 10 phases, the extra
+        amplitudes (falling half) after them."""
+        if s >= N_PHASES and s - N_PHASES < len(self.extra_amplitudes):
+            return float(self.extra_amplitudes[s - N_PHASES]), False
+        return phase_amplitude(s)
 
     # ---- analytic anatomy in the undeformed configuration ----------------------------------
     def lung_footprints(self) -> list[tuple[np.ndarray, np.ndarray, float, float, float]]:
@@ -501,12 +513,12 @@ class Phantom:
 
     def to_phase(self, X: np.ndarray, s: int) -> np.ndarray:
         """Positions in phase ``s`` of undeformed material points ``X``."""
-        a, rising = phase_amplitude(s)
+        a, rising = self.phase_state(s)
         return _forward(self.deformation, X, a, rising)
 
     def from_phase(self, x: np.ndarray, s: int) -> np.ndarray:
         """Undeformed material points that sit at positions ``x`` in phase ``s``."""
-        a, rising = phase_amplitude(s)
+        a, rising = self.phase_state(s)
         return _inverse(self.deformation, x, a, rising)
 
     def pull_points(self, s: int, ref_points_cm: np.ndarray) -> np.ndarray:
@@ -524,7 +536,7 @@ class Phantom:
             x = self.grid.centres()
             reg = self.regions(x)
             reach = max(float(np.linalg.norm(self.deformation.vector(a, r)))
-                        for a in AMPLITUDE_BINS for r in (False, True))
+                        for a in (*AMPLITUDE_BINS, *self.extra_amplitudes) for r in (False, True))
             sup = (self.deformation.mobility.support(x, reach + 1e-6)
                    if self.deformation.kind == "breathing" else np.ones(len(x), bool))
             self._cache["base"] = {
@@ -550,7 +562,7 @@ class Phantom:
         if key not in self._cache:
             d = self._base()["density"].copy()
             idx, X, reg = self._material_support(s)
-            a, rising = phase_amplitude(s)
+            a, rising = self.phase_state(s)
             d[idx] = self.density_at(X, reg, self.deformation.jacobian(X, a, rising))
             self._cache[key] = d.reshape(self.grid.shape).astype(np.float32)
         return self._cache[key]
@@ -560,7 +572,8 @@ class Phantom:
         if "box" not in self._cache:
             reach = (self.tumour.max_extent_cm + 2.0 * self.grid.voxel_size_cm
                      + max(float(np.linalg.norm(self.deformation.vector(a, r)))
-                           for a in AMPLITUDE_BINS for r in (False, True)))
+                           for a in (*AMPLITUDE_BINS, *self.extra_amplitudes)
+                           for r in (False, True)))
             self._cache["box"] = _box_indices(self.grid, self.tumour.centre, reach)
         return self._cache["box"]
 

@@ -307,8 +307,10 @@ def phase_errors(predicted: np.ndarray, true: np.ndarray) -> dict[str, float]:
     (0 -> 1 -> ... -> 9 -> 0; cyclic distance, 3plus = 3 or more); ``wrong_half``: predicted
     on the other half of the cycle (inhale for exhale or back).
     """
+    # an extra-amplitude phase (docs/method.md §3.7) lies beyond phase 0 on the cycle
     p = np.asarray(predicted, dtype=np.int64)
     s = np.asarray(true, dtype=np.int64)
+    p, s = np.where(p >= N_PHASES, 0, p), np.where(s >= N_PHASES, 0, s)
     d = np.abs(p - s)
     d = np.minimum(d, N_PHASES - d)
     n = max(p.size, 1)
