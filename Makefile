@@ -19,13 +19,18 @@ ABLATIONS ?= all
 ABLATION_PHANTOMS ?= P101 P111 P114
 ABLATION_SCENARIOS ?= 200
 
-.PHONY: all install test reproduce reproduce-quick ablations bench lint clean help
+BEYOND_PHANTOMS ?= P101 P111 P114
+BEYOND_SCENARIOS ?= 200
+
+.PHONY: all install test reproduce reproduce-quick ablations beyond beyond-quick bench lint clean help
 
 help:
 	@echo "make reproduce        run the whole study (generate, optimize, evaluate, report)"
 	@echo "make reproduce-quick  the same on the tiny phantom with few scenarios (minutes)"
 	@echo "make test             run the test suite"
 	@echo "make ablations        the IPAO ablation study (data/ablations.toml) -> results/ablations/"
+	@echo "make beyond           the study under irregular breathing and delivery-time uncertainty"
+	@echo "                      (existing data files, BEYOND_SCENARIOS) -> results/beyond/"
 	@echo "make bench            solver and replay benchmarks -> results/bench.json"
 	@echo "make lint             ruff"
 	@echo "make clean            remove generated data, caches and the virtual environment"
@@ -50,6 +55,13 @@ ablations: $(STAMP)
 
 reproduce-quick: $(STAMP)
 	$(BIN)/python -m ipao.reproduce --quick --workers $(WORKERS) --ablations oracle,adaptive-period
+
+beyond: $(STAMP)
+	$(BIN)/python -m ipao.beyond --phantoms $(BEYOND_PHANTOMS) --scenarios $(BEYOND_SCENARIOS) \
+		--workers $(WORKERS)
+
+beyond-quick: $(STAMP)
+	$(BIN)/python -m ipao.beyond --phantoms tiny --scenarios 20 --workers $(WORKERS) --results results/quick
 
 bench: $(STAMP)
 	$(IPAO) bench

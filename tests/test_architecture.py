@@ -6,7 +6,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 LAYERS = ["core", "model", "dose", "optimize", "evaluate", "report", "drivers", "cli"]
-DRIVERS = {"bench", "reproduce"}
+DRIVERS = {"bench", "reproduce", "beyond"}
 
 
 def _module_name(path: Path) -> str:
