@@ -2,6 +2,7 @@
 adaptive predictor (docs/method.md §3.7, §5.1, §8)."""
 
 import dataclasses
+import json
 import subprocess
 import sys
 
@@ -401,3 +402,38 @@ def test_generate_bad_extra_amplitudes_exit_2(tmp_path):
         lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
         assert r.returncode == 2 and len(lines) == 1 and message in lines[0], r.stderr
         assert not list(tmp_path.glob("*.h5"))
+
+
+def test_make_beyond_driver_end_to_end_on_tiny(tiny_planned, tmp_path):
+    from ipao.beyond import main
+    from ipao.report.beyond import MODELS
+
+    results = tmp_path / "results"
+    assert main(["--phantoms", "tiny", "--scenarios", "3", "--workers", "1", "--data",
+                 str(tiny_planned.parent), "--results", str(results)]) == 0
+    table = pd.read_csv(results / "beyond" / "beyond.csv", comment="#")
+    assert len(table) == len(MODELS) * 4 and set(table["scenarios"]) == {3}
+    assert (results / "beyond" / "beyond.png").stat().st_size > 0
+    ipao = table[table["method"] == "ipao"].set_index("model")
+    assert ipao.loc["study", "advantage_survives"] == pytest.approx(1.0)
+    # the table's numbers are those of the runs' scenario files (% of the 2 Gy prescription)
+    runs = pd.read_csv(results / "beyond" / "tiny" / "scenarios_study-timing.csv", comment="#")
+    d98 = 50.0 * runs[(runs.scenario >= 0) & (runs.method == "ipro")]["ctv_d98"].to_numpy()
+    row = table[(table.model == "timing") & (table.method == "ipro")].iloc[0]
+    assert row["d98_p5"] == pytest.approx(np.percentile(d98, 5), abs=1e-3)
+    # a model that changes only IPAO shares the fixed-plan rows of its sibling run
+    a = table[(table.model == "timing-retime") & (table.method != "ipao")].reset_index(drop=True)
+    b = table[(table.model == "timing") & (table.method != "ipao")].reset_index(drop=True)
+    pd.testing.assert_frame_equal(a.drop(columns="model"), b.drop(columns="model"))
+    # a second run with unchanged inputs skips every stage
+    assert main(["--phantoms", "tiny", "--scenarios", "3", "--workers", "1", "--data",
+                 str(tiny_planned.parent), "--results", str(results)]) == 0
+    assert all(s["status"].startswith("skipped")
+               for s in json.loads((results / "beyond" / "run_info.json").read_text())["stages"])
+
+
+def test_make_beyond_refuses_missing_data(tmp_path, capsys):
+    from ipao.beyond import main
+
+    assert main(["--phantoms", "P101", "--data", str(tmp_path), "--results", str(tmp_path)]) == 2
+    assert "no spot data for P101" in capsys.readouterr().err
