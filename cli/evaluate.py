@@ -96,7 +96,7 @@ def evaluate(
     tag = predictor + model_suffix(motion, timing, ipao_timing)
     for name in (f"scenarios_{tag}.csv", f"dvh_{tag}.h5", f"layers_{tag}.csv",
                  f"timings_{tag}.csv", f"cycles{model_suffix(motion)}.csv"):
-        check_output_path(out / name, inputs=[spot_file, config])
+        check_output_path(out / name, inputs=[spot_file, config, motion_trace])
     try:
         executor = make_executor(workers, scheduler, dask_local)
     except (OSError, TimeoutError) as exc:

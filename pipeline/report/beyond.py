@@ -64,7 +64,11 @@ MODELS = (
 
 COLUMNS = ["phantom", "model", "method", "scenarios", "d98_p5", "d98_iqr", "d98_mean", "d2_mean",
            "ipao_minus_ipro_d98_p5", "ipao_iqr_rel_ipro", "advantage_survives", "signal_correct",
+           "predicted_correct", "phase_off_1", "phase_off_2", "phase_off_3plus", "wrong_half",
            "solve_ms_p50", "solve_ms_p99", "delivery_time_mean_s"]
+#: Predictor-accuracy columns of layers_<run>.csv averaged into the table (IPAO rows).
+ACCURACY = ("signal_correct", "predicted_correct", "phase_off_1", "phase_off_2", "phase_off_3plus",
+            "wrong_half")
 
 
 def _read(path: Path) -> pd.DataFrame:
@@ -102,9 +106,11 @@ def beyond_table(results_dir: str | Path, prescription_gy: float, phantoms: list
     sampled scenarios. Per model (on the IPAO row): IPAO's D98 p5 minus IPRO's (points),
     IPAO's D98 IQR over IPRO's, ``advantage_survives`` = that p5 difference over the same
     difference under the ``study`` model (1 = all of IPAO's advantage survives the added
-    uncertainty, 0 = none, < 0 = IPRO is better), the predictor's accuracy (fraction of each
-    re-optimized layer's spots whose predicted phase was right at the planned times, mean over
-    layers and scenarios) and the per-layer solve wall time (p50, p99).
+    uncertainty, 0 = none, < 0 = IPRO is better), the predictor's accuracy as in
+    ``layers_<run>.csv`` (``signal_correct``: fraction of each re-optimized layer's spots whose
+    predicted phase was right at the planned times; ``predicted_correct`` the same as
+    delivered; ``phase_off_*``, ``wrong_half``; means over layers and scenarios) and the
+    per-layer solve wall time (p50, p99).
     """
     results_dir = Path(results_dir)
     by_name = {m.name: m for m in models}
@@ -138,7 +144,7 @@ def beyond_table(results_dir: str | Path, prescription_gy: float, phantoms: list
                 ipao_iqr_rel_ipro=stats["ipao"]["d98_iqr"] / stats["ipro"]["d98_iqr"]
                 if stats["ipro"]["d98_iqr"] > 0 else float("nan"),
                 advantage_survives=adv / study_adv if study_adv not in (None, 0.0) else float("nan"),
-                signal_correct=float(lay["signal_correct"].mean()),
+                **{k: float(lay[k].mean()) for k in ACCURACY},
                 solve_ms_p50=float(np.percentile(tim["solve_ms"], 50)),
                 solve_ms_p99=float(np.percentile(tim["solve_ms"], 99)))
             rows.extend(stats[m] for m in METHODS)
