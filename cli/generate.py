@@ -29,6 +29,10 @@ def generate(
         "", "--extra-amplitudes",
         help="Comma-separated amplitudes beyond end-inhale (> 0.9, e.g. 1.15,1.3): extra phases "
              "deformed to them, stored as extra dose matrices for --motion irregular/recorded."),
+    extend: Path = typer.Option(
+        None, "--extend",
+        help="Add the --extra-amplitudes phases to this existing spot-data file of the phantom "
+             "instead of generating a new one (its plans stay valid)."),
 ) -> None:
     """Build matched 4D thorax phantoms, their plans and 10 dose-influence matrices each.
 
@@ -50,6 +54,17 @@ def generate(
         raise IpaoError(f"--extra-amplitudes {extra_amplitudes!r} is not a comma-separated list of "
                         "numbers") from None
     extras = check_extra_amplitudes(extras)
+    if extend is not None:
+        from ipao.dose.generate import extend_spot_file
+        if not extras:
+            raise IpaoError("--extend needs --extra-amplitudes")
+        bm = None
+        if beam_model is not None:
+            from ipao.dose import BeamModel
+            bm = BeamModel.from_toml(beam_model)
+        path = extend_spot_file(extend, extras, beam_model=bm, progress=not quiet)
+        typer.echo(f"  added extra phases at amplitudes {', '.join(f'{a:g}' for a in extras)} to {path}")
+        return
     out = out if out is not None else output_data_dir()
     suffix = "" if motion_scale == 1.0 else f"-m{motion_scale:g}"
     names = ["P101", "P111", "P114"] if phantom == "all" else [phantom]

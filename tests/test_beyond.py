@@ -437,3 +437,27 @@ def test_make_beyond_refuses_missing_data(tmp_path, capsys):
 
     assert main(["--phantoms", "P101", "--data", str(tmp_path), "--results", str(tmp_path)]) == 2
     assert "no spot data for P101" in capsys.readouterr().err
+
+
+def test_extend_an_existing_file_keeps_its_plans(tiny_planned, tmp_path):
+    import shutil
+
+    from ipao.core.store import plans_dir, read_extra_dose
+    from ipao.dose.generate import extend_spot_file
+
+    path = tmp_path / "tiny.h5"
+    shutil.copyfile(tiny_planned, path)
+    shutil.copytree(plans_dir(tiny_planned), plans_dir(path))
+    before = read_spot_data(path)
+    extend_spot_file(path, (1.3, 1.15), progress=False)
+    amps, mats = read_extra_dose(path)
+    assert amps == (1.15, 1.3) and len(mats) == 2
+    after = read_spot_data(path)
+    for a, b in zip(before.dose_influence, after.dose_influence, strict=True):
+        assert (a != b).nnz == 0
+    np.testing.assert_array_equal(read_plan(path, "4dro").weights, read_plan(tiny_planned, "4dro").weights)
+    # the irregular model now delivers spots in the extra phases; its manifest says so
+    evaluate_file(path, tmp_path / "out", n_scenarios=5, progress=False, motion="irregular",
+                  methods=("4dro", "ipao"))
+    header = (tmp_path / "out" / "scenarios_study-irregular.csv").read_text().splitlines()[0]
+    assert '"extra_amplitudes": [1.15, 1.3]' in header

@@ -201,21 +201,38 @@ def write_spot_data(path: str | Path, data: SpotData, compression: str | None = 
             pg.create_dataset("indices", data=mat.indices.astype(np.int32), compression=compression)
             pg.create_dataset("indptr", data=mat.indptr.astype(np.int64))
         if extra_dose is not None and len(extra_dose[0]):
-            amps, mats = extra_dose
-            xg = h5.create_group(EXTRA_DOSE_GROUP)
-            xg.attrs["amplitudes"] = np.asarray(amps, dtype=np.float64)
-            xg.attrs["half"] = "falling"
-            xg.attrs["unit"] = "Gy/MU"
-            for j, (amp, mat) in enumerate(zip(amps, mats, strict=True)):
-                mat = sp.csc_array(mat)
-                pg = xg.create_group(f"amp_{j:02d}")
-                pg.attrs["shape"] = np.asarray(mat.shape, dtype=np.int64)
-                pg.attrs["amplitude"] = float(amp)
-                pg.create_dataset("data", data=mat.data.astype(np.float32), compression=compression)
-                pg.create_dataset("indices", data=mat.indices.astype(np.int32), compression=compression)
-                pg.create_dataset("indptr", data=mat.indptr.astype(np.int64))
+            _write_extra_group(h5, *extra_dose, compression)
         h5.create_group("plans")
     return path
+
+
+def _write_extra_group(h5: h5py.File, amps, mats, compression: str | None = None) -> None:
+    """``/dose_extra`` (docs/data-format.md), replacing one that is there."""
+    if EXTRA_DOSE_GROUP in h5:
+        del h5[EXTRA_DOSE_GROUP]
+    xg = h5.create_group(EXTRA_DOSE_GROUP)
+    xg.attrs["amplitudes"] = np.asarray(amps, dtype=np.float64)
+    xg.attrs["half"] = "falling"
+    xg.attrs["unit"] = "Gy/MU"
+    for j, (amp, mat) in enumerate(zip(amps, mats, strict=True)):
+        mat = sp.csc_array(mat)
+        pg = xg.create_group(f"amp_{j:02d}")
+        pg.attrs["shape"] = np.asarray(mat.shape, dtype=np.int64)
+        pg.attrs["amplitude"] = float(amp)
+        pg.create_dataset("data", data=mat.data.astype(np.float32), compression=compression)
+        pg.create_dataset("indices", data=mat.indices.astype(np.int32), compression=compression)
+        pg.create_dataset("indptr", data=mat.indptr.astype(np.int64))
+
+
+def add_extra_dose(path: str | Path, amplitudes, matrices) -> Path:
+    """Add (or replace) the extra-amplitude phases of an existing spot file, atomically (a
+    copy of the file gets them, then replaces it). Nothing else of the file changes, so its
+    plans stay valid."""
+    meta = read_spot_data(path, matrices=False)
+    _check_extra_dose((amplitudes, matrices), meta, str(path))
+    with atomic_path(path, copy_existing=True) as tmp, h5py.File(tmp, "a") as h5:
+        _write_extra_group(h5, amplitudes, matrices)
+    return Path(path)
 
 
 #: HDF5 group of the extra-amplitude dose matrices (additive: files without it have none).

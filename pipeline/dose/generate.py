@@ -340,3 +340,47 @@ def _extra_phase_matrices(phantom: Phantom, plan: PlanGeometry, voxel_index: np.
         out.append(phase_matrix(extended, plan, s, voxel_index, beam_model,
                                 rsp=rsp_from_density(extended.density(s)), rel_cutoff=rel_cutoff))
     return out
+
+
+def extend_spot_file(spot_file: str | Path, extra_amplitudes, beam_model=None,
+                     progress: bool = True) -> Path:
+    """Add extra-amplitude phases (docs/method.md §3.7) to an existing spot-data file of one of
+    ipao's phantoms, keeping everything else of it, its plans included.
+
+    The phantom and its plan geometry are rebuilt from the phantom configuration named in the
+    file (with its motion scale and dose cut-off); the file's spot table and voxel rows must be
+    the rebuilt ones exactly, else a one-line :class:`IpaoError` (the file was made otherwise).
+    """
+    from ..core.errors import IpaoError
+    from ..core.store import add_extra_dose, read_spot_data
+    from ..dose import load_default_beam_model, rsp_from_density
+
+    amps = check_extra_amplitudes(extra_amplitudes)
+    if not amps:
+        raise IpaoError("--extend needs --extra-amplitudes")
+    meta = read_spot_data(spot_file, matrices=False)
+    prov = meta.provenance
+    try:
+        cfg = load_phantom_config(str(prov.get("phantom", meta.name)))
+    except IpaoError:
+        raise IpaoError(f"{spot_file}: phantom '{meta.name}' has no configuration to rebuild it "
+                        "from (only files made by `ipao generate` can be extended)") from None
+    factor = float(prov.get("motion_scale_factor", 1.0))
+    rel_cutoff = float(prov.get("rel_cutoff", DEFAULT_REL_CUTOFF))
+    bm = beam_model if beam_model is not None else load_default_beam_model()
+    phantom = build_phantom(cfg, reference_phase=int(meta.reference_phase), motion_factor=factor)
+    rsp = [rsp_from_density(phantom.density(s)) for s in range(N_PHASES)]
+    plan = build_plan_geometry(phantom, cfg, rsp_phases=rsp, beam_model=bm)
+    voxel_index, _, _ = dose_rows(phantom)
+    table = plan.spot_table()
+    same = (np.array_equal(voxel_index, meta.voxel_index)
+            and all(np.array_equal(getattr(table, k), getattr(meta.spots, k))
+                    for k in ("field", "layer", "energy_mev", "y_cm", "z_cm")))
+    if not same:
+        raise IpaoError(f"{spot_file}: its spots or voxel rows differ from phantom '{cfg.name}' "
+                        "rebuilt now (another configuration or ipao version); regenerate it with "
+                        "`ipao generate --extra-amplitudes` instead")
+    if progress:
+        print(f"extend {cfg.name}: {len(amps)} extra phases", flush=True)
+    mats = _extra_phase_matrices(phantom, plan, voxel_index, bm, rel_cutoff, amps)
+    return add_extra_dose(spot_file, amps, mats)
