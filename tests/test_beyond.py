@@ -461,3 +461,35 @@ def test_extend_an_existing_file_keeps_its_plans(tiny_planned, tmp_path):
                   methods=("4dro", "ipao"))
     header = (tmp_path / "out" / "scenarios_study-irregular.csv").read_text().splitlines()[0]
     assert '"extra_amplitudes": [1.15, 1.3]' in header
+
+
+def test_ipao_clock_nominal_or_retimed_at_the_true_layer_start():
+    data = make_spot_data(n_layers=2)
+    s = data.spots
+    w = _weights(len(s))
+    stack = PhaseStack(data.dose_influence)
+    cover = scenario_cover_ms(s, [w], CFG.timing)
+    sampler = CycleSampler(data.mean_period_s, data.sd_period_s, CFG.breathing, 2, data.name)
+    true = SpotTiming(np.where(s.layer == 0, 1230.0 + 300.0, 1230.0), np.ones(len(s)))
+    t_true = spot_start_times(w, s.field, s.layer, s.y_cm, s.z_cm, CFG.timing, true)
+    second = s.layer == 1
+    objset = ObjectiveSet.from_spot_data(CFG, data)
+    differ = 0
+    for i in range(8):
+        scen = sampler.scenario(i, cover)
+        planned = {}
+        for clock in ("nominal", "retime"):
+            settings = dataclasses.replace(
+                experiment_ipao_settings(CFG, Predictor("oracle", data.mean_period_s)),
+                clock=clock, record_problems=True, problems=[])
+            run_ipao(stack, s, objset, w, scen, CFG.timing, settings, true=true)
+            (_, _, s_pred, x_before), = settings.problems   # one re-optimization: layer 1
+            np.testing.assert_array_equal(x_before, w[second])  # the first layer went as planned
+            planned[clock] = s_pred
+        # the oracle's phases at the times each controller planned with: the true start of the
+        # layer (retime), or 300 ms earlier, after the nominal energy switch (nominal)
+        np.testing.assert_array_equal(planned["retime"], scen.phase_at(s.field[second], t_true[second]))
+        np.testing.assert_array_equal(planned["nominal"],
+                                      scen.phase_at(s.field[second], t_true[second] - 300.0))
+        differ += not np.array_equal(planned["retime"], planned["nominal"])
+    assert differ >= 2
