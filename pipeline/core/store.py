@@ -276,9 +276,31 @@ def read_extra_dose(path: str | Path, matrices: bool = True) -> tuple[tuple[floa
             return amps, []
         n_vox = int(_dataset(h5, "voxels/index", src, 1, "int").size)
         n_spots = int(_dataset(h5, "spots/field", src, 1, "int").size)
-        mats = [_read_matrix(h5, j, n_vox, n_spots, src, key=f"{EXTRA_DOSE_GROUP}/amp_{j:02d}")
+        mats = [_read_extra_matrix(h5, f"{EXTRA_DOSE_GROUP}/amp_{j:02d}", n_vox, n_spots, src)
                 for j in range(len(amps))]
         return amps, mats
+
+
+def _read_extra_matrix(h5: h5py.File, key: str, n_vox: int, n_spots: int, src: str) -> sp.csc_array:
+    """One extra-amplitude CSC matrix, with the checks of the phase matrices (kept apart from
+    the phases' reader, which is tuned for memory)."""
+    g = _group(h5, key, src)
+    shape = tuple(typed_attr(g, "shape", src, key, "int", (2,), lo=0).tolist())
+    if shape != (n_vox, n_spots):
+        raise StoreError(f"{src}: '/{key}' has shape {shape}, expected ({n_vox}, {n_spots})")
+    _check_matrix_layout(h5, key, src)
+    data = np.asarray(h5[key + "/data"][()])
+    indices = np.asarray(h5[key + "/indices"][()])
+    indptr = np.asarray(h5[key + "/indptr"][()])
+    if indptr.size != n_spots + 1 or indptr[0] != 0 or indptr[-1] != data.size \
+            or indices.size != data.size or np.any(np.diff(indptr) < 0):
+        raise StoreError(f"{src}: '/{key}' is not a valid CSC matrix (indptr/indices/data disagree)")
+    if indices.size and (indices.min() < 0 or indices.max() >= n_vox):
+        raise StoreError(f"{src}: '/{key}/indices' has row indices outside 0..{n_vox - 1}")
+    if not np.all(np.isfinite(data)) or np.any(data < 0):
+        raise StoreError(f"{src}: '/{key}/data' has NaN/Inf or negative entries")
+    return sp.csc_array((data, indices.astype(np.int32, copy=False), indptr.astype(np.int64, copy=False)),
+                        shape=shape)
 
 
 def plans_dir(path: str | Path) -> Path:
@@ -567,9 +589,8 @@ def _attr(obj, key: str, src: str, where: str):
     return obj.attrs[key]
 
 
-def _read_matrix(h5: h5py.File, phase: int, n_vox: int, n_spots: int, src: str,
-                 key: str | None = None) -> sp.csc_array:
-    key = key or f"dose/phase_{phase:02d}"
+def _read_matrix(h5: h5py.File, phase: int, n_vox: int, n_spots: int, src: str) -> sp.csc_array:
+    key = f"dose/phase_{phase:02d}"
     g = _group(h5, key, src)
     shape = tuple(typed_attr(g, "shape", src, key, "int", (2,), lo=0).tolist())
     if shape != (n_vox, n_spots):
