@@ -55,6 +55,12 @@ class IpaoSettings:
     lower : float
         Minimum spot weight l, MU.
     predictor : Predictor
+    clock : ``"nominal"`` | ``"retime"``
+        Under delivery-time uncertainty (docs/method.md §5.1) the controller always knows the
+        true time now (the end of the last delivered spot) and times every spot it plans for
+        with the nominal model; ``nominal`` also assumes the nominal energy switch before the
+        next layer, ``retime`` takes the true start of the next layer (a controller that
+        re-times its prediction when the switch ends). No effect with nominal timing.
     horizon : ``"layer"`` | ``"two-layers"`` | ``"field"``
         Weights re-optimized at each point: the next layer (the study's), the next two layers of
         the field, or every remaining layer of the field. Only the next layer is delivered
@@ -70,12 +76,6 @@ class IpaoSettings:
         every other layer (to measure what the planned first layer costs).
     incremental : bool
         Update the predicted rest dose instead of recomputing it (the same result, faster).
-    clock : ``"nominal"`` | ``"retime"``
-        Under delivery-time uncertainty (docs/method.md §5.1) the controller always knows the
-        true time now (the end of the last delivered spot) and times every spot it plans for
-        with the nominal model; ``nominal`` also assumes the nominal energy switch before the
-        next layer, ``retime`` takes the true start of the next layer (a controller that
-        re-times its prediction when the switch ends). No effect with nominal timing.
     """
 
     solver: str = "newton"
@@ -83,12 +83,12 @@ class IpaoSettings:
     rtol: float = 1e-9
     lower: float = 0.02
     predictor: Predictor | None = None
+    clock: str = "nominal"
     horizon: str = "layer"
     rest_dose: str = "predicted"
     phase_occupancy: np.ndarray | None = None
     first_layer: str = "planned"
     incremental: bool = True
-    clock: str = "nominal"
     record_problems: bool = False
     problems: list = field(default_factory=list)
 
