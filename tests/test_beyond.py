@@ -493,3 +493,21 @@ def test_ipao_clock_nominal_or_retimed_at_the_true_layer_start():
                                       scen.phase_at(s.field[second], t_true[second] - 300.0))
         differ += not np.array_equal(planned["retime"], planned["nominal"])
     assert differ >= 2
+
+
+def test_adaptive_predictor_on_a_trace_that_starts_mid_breath(tmp_path):
+    # a periodic trace, tau = 4.1 s, A = 1.2, n = 2, read from 10 s on: mid-breath
+    t = np.arange(0.0, 200.0, 0.005)
+    p = tmp_path / "t.csv"
+    pd.DataFrame({"time_s": t, "amplitude": 1.2 * np.sin(np.pi * t / 4.1) ** 4}).to_csv(p, index=False)
+    scen = RecordedScenarios(read_motion_trace(p), 10.0).scenario(1, np.array([60000.0]))
+    pred = Predictor("adaptive", 3.7)
+    early = pred.observe(scen, 0, 1000.0, np.zeros(1))
+    assert early.completed_cycles()[0].size == 0 and early.current_cycle_start_ms() is None
+    view = pred.observe(scen, 0, 14000.0, np.zeros(1))
+    est = pred.adaptive_estimate(view)
+    assert est["tau_ms"] == pytest.approx(4100.0, abs=10.0)     # the partial first breath left out
+    assert est["amplitude"] == pytest.approx(1.2, abs=5e-3)
+    tt = np.linspace(14000.0, 18000.0, 300)
+    field = np.zeros(tt.size, dtype=int)
+    assert (pred.predict(view, field, tt) == scen.phase_at(field, tt)).mean() > 0.97

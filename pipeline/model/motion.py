@@ -440,7 +440,8 @@ class TraceBreathing:
     The amplitude between samples is interpolated linearly; a time is on the rising half when
     the trace increases over its sample interval. Cycles (for the predictors) start where the
     trace turns from not rising to rising; a cycle's A is its largest sample, its n the nominal
-    one (a trace has no n).
+    one (a trace has no n). What comes before the first such turn is a partial cycle
+    (``partial_first``): the trace may start anywhere in a breath.
 
     Attributes
     ----------
@@ -454,10 +455,11 @@ class TraceBreathing:
     trace: np.ndarray
     nominal_shape_n: int = 2
     regular = False  # not the study's signal: values come from the trace
+    partial_first = True  # the breath before the first observed end-exhale is incomplete
 
     def __post_init__(self):
         up = np.diff(self.trace) > 0
-        starts = np.flatnonzero(up & ~np.r_[False, up[:-1]])
+        starts = np.flatnonzero(up[1:] & ~up[:-1]) + 1  # turns to rising (t = 0 is unknown)
         start = np.unique(np.r_[0.0, self.time_ms[starts]])
         bounds = np.r_[start, self.time_ms[-1]]
         length = np.diff(bounds)
@@ -671,15 +673,21 @@ class ObservedBreathing:
             sig = self.scenario.fields[f]
             length = sig.cycle_length_ms
             done = np.cumsum(length) <= self._seen_until(f)
+            if getattr(sig, "partial_first", False):
+                done[0] = False  # a recorded trace's first breath is not a whole cycle
             out[0].append(np.full(int(done.sum()), f))
             out[1].append(sig.start_ms[done])
             out[2].append(length[done])
         return tuple(np.concatenate(v) for v in out)
 
-    def current_cycle_start_ms(self) -> float:
-        """Start of the cycle in progress now (an observed end-exhale), ms in this field."""
+    def current_cycle_start_ms(self) -> float | None:
+        """Start of the cycle in progress now (an observed end-exhale), ms in this field; None
+        while a recorded trace is still in its first, partial breath."""
         signal = self.scenario.fields[self.field]
-        return float(signal.start_ms[int(signal.cycle_index(np.array([self.now_ms]))[0])])
+        c = int(signal.cycle_index(np.array([self.now_ms]))[0])
+        if c == 0 and getattr(signal, "partial_first", False):
+            return None
+        return float(signal.start_ms[c])
 
     def true_phases(self, spot_field: np.ndarray, t_ms: np.ndarray) -> np.ndarray:
         """True phases at any times, future included: only for a ``lookahead`` (oracle) view."""
@@ -865,9 +873,12 @@ class Predictor:
         now = observed.now_ms
         if now > 0.0:
             c0 = observed.current_cycle_start_ms()
-            b0 = float(observed.amplitude_at(observed.field, np.array([c0]))[0])
+            # before the field's first observed end-exhale (a recorded trace's first breath):
+            # the nominal zero baseline
+            b0 = 0.0 if c0 is None else float(observed.amplitude_at(observed.field, np.array([c0]))[0])
             here = start[fld == observed.field]
-            here = here[here < c0]
+            here = here[here < c0] if c0 is not None else here[:0]
+            c0 = 0.0 if c0 is None else c0
             drift = 0.0
             if here.size:
                 b_prev = float(observed.amplitude_at(observed.field, here[-1:])[0])
