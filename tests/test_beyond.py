@@ -511,3 +511,20 @@ def test_adaptive_predictor_on_a_trace_that_starts_mid_breath(tmp_path):
     tt = np.linspace(14000.0, 18000.0, 300)
     field = np.zeros(tt.size, dtype=int)
     assert (pred.predict(view, field, tt) == scen.phase_at(field, tt)).mean() > 0.97
+
+
+def test_adaptive_fit_recovers_the_current_cycle_from_its_observed_part():
+    irr = _irregular(drift_cm_per_min=0.0, pause_probability=0.0)
+    pred = Predictor("adaptive", 3.7)
+    hits = 0
+    for i in range(12):
+        fb = irr.scenario(i, np.array([60000.0])).fields[0]
+        c = 6  # a cycle well after the first completed ones
+        now = fb.start_ms[c] + 0.45 * fb.period_ms[c]   # just before its peak
+        est = pred.adaptive_estimate(pred.observe(dataclasses.replace(
+            nominal_scenario(3.7, np.array([1.0]), CFG.breathing), fields=(fb,)), 0, now, np.zeros(1)))
+        if est["shape_n"] == fb.shape_n[c] and abs(est["cycle_amplitude"] - fb.amplitude[c]) < 0.05:
+            hits += 1
+        # the period is fitted on a grid of 5 % steps around the estimate from past cycles
+        assert abs(est["cycle_tau_ms"] / fb.period_ms[c] - 1.0) < 0.05
+    assert hits >= 10

@@ -755,6 +755,12 @@ ADAPTIVE_WINDOW = 5
 ADAPTIVE_SAMPLES = 64
 #: How far back (ms) the ``adaptive`` predictor looks to tell rising from falling.
 ADAPTIVE_SLOPE_MS = 20.0
+#: Shape exponents the ``adaptive`` predictor fits the current cycle with (the Lujan family).
+ADAPTIVE_SHAPES = (1, 2, 3)
+#: Observed time into the current cycle (ms) before the ``adaptive`` predictor fits it.
+ADAPTIVE_FIT_MIN_MS = 300.0
+#: Periods the ``adaptive`` predictor tries for the current cycle, relative to its estimate.
+ADAPTIVE_PERIOD_GRID = np.linspace(0.8, 1.2, 9)
 #: What a predictor assumes about cycles that have not started: the current cycle's A and n
 #: (the study's reading), or the nominal ones (the source is ambiguous).
 FUTURE_CYCLES = ("current", "nominal")
@@ -854,8 +860,12 @@ class Predictor:
         baseline at the current cycle's start and its drift rate (from the previous cycle start
         of the field), the current value a(now) and whether it is rising (a(now) against
         :data:`ADAPTIVE_SLOPE_MS` earlier). Before any cycle completes: mu_tau and the nominal A.
-        Returns ``tau_ms, amplitude, shape_n, baseline_ms, baseline, drift_per_ms, a_now,
-        rising``.
+        Once :data:`ADAPTIVE_FIT_MIN_MS` of the current cycle are observed, its A, n and period
+        are fitted to the observed part (least squares in A for each n of
+        :data:`ADAPTIVE_SHAPES` and each period of :data:`ADAPTIVE_PERIOD_GRID` times the
+        estimate, with the estimated baseline); before that, the estimated A and tau and the
+        nominal n. Returns ``tau_ms, amplitude, cycle_amplitude, cycle_tau_ms, shape_n,
+        baseline_ms, baseline, drift_per_ms, a_now, rising``.
         """
         fld, start, length = observed.completed_cycles()
         fld, start, length = (v[-ADAPTIVE_WINDOW:] for v in (fld, start, length))
@@ -867,12 +877,13 @@ class Predictor:
                            - observed.amplitude_at(int(f), np.array([s0]))[0])
                      for f, s0, ln in zip(fld, start, length, strict=True)]
             amp = max(float(np.mean(rises)), 1e-3)
-        est = {"tau_ms": tau, "amplitude": amp, "shape_n": float(self.nominal_shape_n),
-               "baseline_ms": 0.0, "baseline": 0.0, "drift_per_ms": 0.0, "a_now": 0.0,
-               "rising": 1.0}
+        est = {"tau_ms": tau, "amplitude": amp, "cycle_amplitude": amp, "cycle_tau_ms": tau,
+               "shape_n": float(self.nominal_shape_n), "baseline_ms": 0.0, "baseline": 0.0,
+               "drift_per_ms": 0.0, "a_now": 0.0, "rising": 1.0}
         now = observed.now_ms
         if now > 0.0:
             c0 = observed.current_cycle_start_ms()
+            seen_start = c0 is not None
             # before the field's first observed end-exhale (a recorded trace's first breath):
             # the nominal zero baseline
             b0 = 0.0 if c0 is None else float(observed.amplitude_at(observed.field, np.array([c0]))[0])
@@ -887,7 +898,33 @@ class Predictor:
             a_now, a_back = observed.amplitude_at(observed.field, np.array([now, back]))
             est.update(baseline_ms=c0, baseline=b0, drift_per_ms=drift, a_now=float(a_now),
                        rising=float(a_now > a_back))
+            if seen_start and now - c0 >= ADAPTIVE_FIT_MIN_MS:
+                est.update(self._fit_current_cycle(observed, c0, now, tau, b0, drift))
         return est
+
+    def _fit_current_cycle(self, observed: ObservedBreathing, c0: float, now: float, tau: float,
+                           b0: float, drift: float) -> dict[str, float]:
+        """A and n of the current cycle fitted to its observed part (see
+        :meth:`adaptive_estimate`); {} when the part seen is too flat to tell."""
+        ts = c0 + (now - c0) * (np.arange(ADAPTIVE_SAMPLES // 2) + 0.5) / (ADAPTIVE_SAMPLES // 2)
+        y = observed.amplitude_at(observed.field, ts) - (b0 + drift * (ts - c0))
+        if float(y.max()) < 0.05:
+            return {}
+        best = None
+        for period in tau * ADAPTIVE_PERIOD_GRID:
+            u = np.clip((ts - c0) / period, 0.0, 1.0)
+            for n in ADAPTIVE_SHAPES:
+                shape = np.sin(np.pi * u) ** (2 * n)
+                norm = float(shape @ shape)
+                if norm < 1e-9:
+                    continue
+                amp = float(np.clip((y @ shape) / norm, 0.2, 3.0))
+                sse = float(np.sum((y - amp * shape) ** 2))
+                if best is None or sse < best[0]:
+                    best = (sse, amp, n, float(period))
+        if best is None:
+            return {}
+        return {"cycle_amplitude": best[1], "shape_n": float(best[2]), "cycle_tau_ms": best[3]}
 
     def _predict_adaptive(self, observed: ObservedBreathing, spot_field: np.ndarray,
                           t: np.ndarray) -> np.ndarray:
@@ -902,13 +939,20 @@ class Predictor:
         if now > 0.0:
             def baseline(tt):
                 return est["baseline"] + est["drift_per_ms"] * (np.asarray(tt) - est["baseline_ms"])
-            r = np.clip((est["a_now"] - float(baseline(now))) / amp, 0.0, 1.0)
+            current = est["cycle_amplitude"]
+            r = np.clip((est["a_now"] - float(baseline(now))) / current, 0.0, 1.0)
             theta = float(np.arcsin(r ** (1.0 / (2 * n))))
             if not est["rising"]:
                 theta = np.pi - theta
-            angle = theta + np.pi * (t[here] - now) / tau
+            # the rest of this cycle at its fitted A and period, later cycles at the estimates
+            tau_c = est["cycle_tau_ms"]
+            angle = theta + np.pi * (t[here] - now) / tau_c
+            later = angle >= np.pi
+            end_ms = now + (np.pi - theta) * tau_c / np.pi
+            angle[later] = np.pi + np.pi * (t[here][later] - end_ms) / tau
             wrapped = np.mod(angle, np.pi)
-            a = baseline(t[here]) + amp * np.sin(wrapped) ** (2 * n)
+            peak = np.where(angle < np.pi, current, amp)
+            a = baseline(t[here]) + peak * np.sin(wrapped) ** (2 * n)
             out[here] = phase_of(a, wrapped < 0.5 * np.pi, self.extra_amplitudes)
         else:
             out[here] = predict_phases_new_field(t[here], amp, n, tau, self.extra_amplitudes)
