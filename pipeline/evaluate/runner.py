@@ -19,7 +19,7 @@ Beyond the study (docs/method.md §3.7, §5.1): ``motion`` (``irregular``, ``rec
 ``timing`` (``uncertain``) select other breathing and delivery-time models; the run's files
 then carry the models in their name (:attr:`RunSpec.run_tag`), the manifest and the CSV
 headers record their parameters, and ``irregular`` writes its cycles (with pauses and drift)
-to ``cycles_<tag>.csv``. The defaults (``study``, ``nominal``) are the study, bit for bit.
+to ``cycles-irregular.csv``. The defaults (``study``, ``nominal``) are the study, bit for bit.
 """
 
 from __future__ import annotations
