@@ -189,6 +189,7 @@ def load_context(spec: RunSpec) -> WorkerContext:
     ctx = WorkerContext(cfg, data, stack, plans, plan_spots, cover, sampler,
                         ObjectiveSet.from_spot_data(cfg, data),
                         dvh_grid(cfg.evaluation.dvh_max_gy, cfg.evaluation.dvh_step_gy))
+    _warm_up_layer_solver(ctx)
     _LOADED = (key, ctx)
     return ctx
 
@@ -230,6 +231,24 @@ def _beyond_models(spec: RunSpec, ctx: WorkerContext) -> tuple:
             stack = PhaseStack([ctx.stack.phase_matrix(p) for p in range(ctx.stack.n_phases)] + mats)
     _MODELS = (key, (source, timing, stack, tuple(extra)))
     return _MODELS[1]
+
+
+def _warm_up_layer_solver(ctx: WorkerContext) -> None:
+    """Compile the layer solver's numba kernels before any timed solve.
+
+    On a fresh install (empty numba cache) the first layer solve of a process took 37 s of
+    compilation (P101, measured); a treatment controller would be warmed up before the beam
+    is on, and the per-layer solve times must measure the solve. A three-spot problem on the
+    first layer of the spot table, discarded; it changes no state, so results are unchanged.
+    """
+    from ..optimize.layer import solve_layer
+
+    first = np.flatnonzero(ctx.data.spots.layer == ctx.data.spots.layer[0])[:3]
+    if first.size == 0:
+        return
+    solve_layer(ctx.objset, np.zeros(ctx.stack.n_vox), ctx.stack, first,
+                np.zeros(first.size, dtype=np.int64), np.ones(first.size),
+                ctx.cfg.min_spot_weight_mu, max_iter=2)
 
 
 def evaluate_chunk(task: tuple[RunSpec, tuple[int, ...]]) -> dict[str, np.ndarray]:
