@@ -18,6 +18,8 @@ WORKERS  ?= 2
 ABLATIONS ?= all
 ABLATION_PHANTOMS ?= P101 P111 P114
 ABLATION_SCENARIOS ?= 200
+DATA_ABLATIONS ?= all
+DATA_ABLATION_PHANTOMS ?= P101
 
 BEYOND_PHANTOMS ?= P101 P111 P114
 BEYOND_SCENARIOS ?= 200
@@ -52,6 +54,8 @@ reproduce: $(STAMP)
 ablations: $(STAMP)
 	$(BIN)/python -m ipao.reproduce --phantoms $(ABLATION_PHANTOMS) --workers $(WORKERS) \
 		--ablations $(ABLATIONS) --ablation-scenarios $(ABLATION_SCENARIOS)
+	$(BIN)/python -m ipao.reproduce --ablations-only --phantoms $(DATA_ABLATION_PHANTOMS) \
+		--workers $(WORKERS) --data-ablations $(DATA_ABLATIONS) --ablation-scenarios $(ABLATION_SCENARIOS)
 
 reproduce-quick: $(STAMP)
 	$(BIN)/python -m ipao.reproduce --quick --workers $(WORKERS) --ablations oracle,adaptive-period
