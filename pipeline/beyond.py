@@ -14,7 +14,6 @@ evaluation seed (skipped when its inputs are unchanged, as in :mod:`ipao.reprodu
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 import time
@@ -22,7 +21,7 @@ from pathlib import Path
 
 from .core.config import data_file, load_experiment_config, output_data_dir
 from .core.provenance import source_fingerprint
-from .reproduce import Stage, fingerprint, run_stage
+from .reproduce import Stage, run_stages
 
 
 def plan_beyond_stages(phantoms: list[str], n_scenarios: int, workers: int, data: Path,
@@ -71,27 +70,10 @@ def main(argv: list[str] | None = None) -> int:
     stamps = results / "beyond" / ".stamps"
     stamps.mkdir(parents=True, exist_ok=True)
     source = source_fingerprint()
-    ipao = [sys.executable, "-m", "ipao.cli.main"]
-    tty = sys.stdout.isatty()
-    timings = []
     t_all = time.perf_counter()
-    for k, st in enumerate(stages, start=1):
-        label = f"[stage {k}/{len(stages)}] {st.name}"
-        stamp = stamps / (hashlib.sha1(st.name.encode()).hexdigest()[:12] + ".json")
-        fp = fingerprint(st, source)
-        if not args.force and stamp.exists() and json.loads(stamp.read_text()).get("fingerprint") == fp:
-            timings.append((st.name, "skipped (inputs unchanged)", 0.0))
-            print(f"== {label}: up to date, skipped", flush=True)
-            continue
-        print(f"== {label}: ipao {' '.join(st.argv)}", flush=True)
-        t0 = time.perf_counter()
-        rc = run_stage(ipao + st.argv, label, None, 0.0, tty)
-        dt = time.perf_counter() - t0
-        if rc != 0:
-            print(f"== {st.name} failed (exit {rc}) after {dt:.1f} s", file=sys.stderr)
-            return rc
-        stamp.write_text(json.dumps({"stage": st.name, "fingerprint": fingerprint(st, source)}))
-        timings.append((st.name, "ran", dt))
+    rc, timings = run_stages(stages, stamps, source, args.force)
+    if rc != 0:
+        return rc
 
     from .core.atomic import atomic_output, write_frame_atomic
     from .core.errors import IpaoError

@@ -333,6 +333,54 @@ def run_stage(cmd: list[str], label: str, stage_expected: float | None, rest_exp
     return rc
 
 
+def run_stages(stages: list[Stage], stamps: Path, source: str, force: bool = False,
+               expected: dict[str, float] | None = None) -> tuple[int, list[tuple[str, str, float]]]:
+    """Run ``stages`` in order, skipping each whose stamp in ``stamps`` records the same
+    fingerprint (its inputs, command line and ``source``) and whose outputs exist.
+
+    ``expected``: expected seconds per stage name (progress lines and ETA). Returns the exit
+    status of the first failing stage (0 when all succeed) and ``(stage, status, seconds)``
+    per stage run or skipped so far. Shared by ``make reproduce`` and ``make beyond``.
+    """
+    expected = expected or {}
+    ipao = [sys.executable, "-m", "ipao.cli.main"]
+    tty = sys.stdout.isatty()
+    timings: list[tuple[str, str, float]] = []
+    for k, st in enumerate(stages, start=1):
+        label = f"[stage {k}/{len(stages)}] {st.name}"
+        rest = sum(expected.get(s2.name, 0.0) for s2 in stages[k:])
+        stamp = stamps / (hashlib.sha1(st.name.encode()).hexdigest()[:12] + ".json")
+        fp = fingerprint(st, source)
+        if not force and not st.always and stamp.exists() \
+                and json.loads(stamp.read_text()).get("fingerprint") == fp \
+                and all(p.exists() for p in st.outputs):
+            timings.append((st.name, "skipped (inputs unchanged)", 0.0))
+            print(f"== {label}: up to date, skipped", flush=True)
+            continue
+        eta = (f" (expected {_fmt_s(expected[st.name])}; whole run done in about "
+               f"{_fmt_s(expected[st.name] + rest)})" if st.name in expected else "")
+        what = " ".join(st.argv) if st.action is not None else "ipao " + " ".join(st.argv)
+        print(f"== {label}: {what}{eta}", flush=True)
+        t0 = time.perf_counter()
+        if st.action is not None:
+            try:
+                st.action()
+                rc = 0
+            except (OSError, ValueError, IpaoError) as exc:
+                print(f"error: {st.name}: {exc}", file=sys.stderr)
+                rc = 2
+        else:
+            rc = run_stage(ipao + st.argv, label, expected.get(st.name), rest, tty)
+        dt = time.perf_counter() - t0
+        if rc != 0:
+            print(f"== {st.name} failed (exit {rc}) after {dt:.1f} s", file=sys.stderr)
+            return rc, timings
+        # stamp after success only, with the inputs as they are now (outputs may be inputs later)
+        stamp.write_text(json.dumps({"stage": st.name, "fingerprint": fingerprint(st, source)}))
+        timings.append((st.name, "ran", dt))
+    return 0, timings
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ipao.reproduce", description=__doc__.splitlines()[0])
     ap.add_argument("--phantoms", nargs="+", default=["P101", "P111", "P114"])
@@ -390,9 +438,6 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     stamps.mkdir(parents=True, exist_ok=True)
     source = source_fingerprint()
-    timings: list[tuple[str, str, float]] = []
-    ipao = [sys.executable, "-m", "ipao.cli.main"]
-    tty = sys.stdout.isatty()
     probe = speed_probe_gbs()
     expected = expected_seconds(results, stages, probe)
     if expected:
@@ -402,38 +447,9 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(f"== {len(stages)} stages (no recorded run to estimate the time from)", flush=True)
     t_all = time.perf_counter()
-    for k, st in enumerate(stages, start=1):
-        label = f"[stage {k}/{len(stages)}] {st.name}"
-        rest = sum(expected.get(s2.name, 0.0) for s2 in stages[k:])
-        stamp = stamps / (hashlib.sha1(st.name.encode()).hexdigest()[:12] + ".json")
-        fp = fingerprint(st, source)
-        if not args.force and not st.always and stamp.exists() \
-                and json.loads(stamp.read_text()).get("fingerprint") == fp \
-                and all(p.exists() for p in st.outputs):
-            timings.append((st.name, "skipped (inputs unchanged)", 0.0))
-            print(f"== [stage {k}/{len(stages)}] {st.name}: up to date, skipped", flush=True)
-            continue
-        eta = (f" (expected {_fmt_s(expected[st.name])}; whole run done in about "
-               f"{_fmt_s(expected[st.name] + rest)})" if st.name in expected else "")
-        what = " ".join(st.argv) if st.action is not None else "ipao " + " ".join(st.argv)
-        print(f"== {label}: {what}{eta}", flush=True)
-        t0 = time.perf_counter()
-        if st.action is not None:
-            try:
-                st.action()
-                rc = 0
-            except (OSError, ValueError, IpaoError) as exc:
-                print(f"error: {st.name}: {exc}", file=sys.stderr)
-                rc = 2
-        else:
-            rc = run_stage(ipao + st.argv, label, expected.get(st.name), rest, tty)
-        dt = time.perf_counter() - t0
-        if rc != 0:
-            print(f"== {st.name} failed (exit {rc}) after {dt:.1f} s", file=sys.stderr)
-            return rc
-        # stamp after success only, with the inputs as they are now (outputs may be inputs later)
-        stamp.write_text(json.dumps({"stage": st.name, "fingerprint": fingerprint(st, source)}))
-        timings.append((st.name, "ran", dt))
+    rc, timings = run_stages(stages, stamps, source, args.force, expected)
+    if rc != 0:
+        return rc
     total = time.perf_counter() - t_all
     print("\nstage timings:")
     for name, status, dt in timings:
