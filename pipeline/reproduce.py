@@ -88,26 +88,20 @@ def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, resu
     for ph in phantoms:
         h5 = data / f"{ph}.h5"
         cfg = phantom_config_path(ph)
-        if not study:
-            stages.extend(_ablation_stages(ph, h5, exp, workers, results, ablations or [],
-                                           20 if quick else ablation_scenarios))
-            stages.extend(_data_ablation_stages(ph, h5, exp, workers, data, results,
-                                                data_ablations or [],
-                                                20 if quick else ablation_scenarios))
-            continue
-        stages.append(Stage(f"generate {ph}", "generate",
-                            ["generate", "--phantom", ph, "--out", str(data), "--figures", str(results),
-                             "--quiet"],
-                            [cfg, data_file("beam_model.toml")], [h5]))
-        stages.append(Stage(f"optimize {ph}", "optimize",
-                            ["optimize", str(h5), "--method", "all", *budget, "--config", str(exp),
-                             "--no-progress"],
-                            [h5, exp], [h5]))
-        stages.append(Stage(f"evaluate {ph} (study)", "evaluate",
-                            ["evaluate", str(h5), "--methods", "4dro,ipo,ipro,ipao", "--predictor",
-                             "study", "--workers", str(workers), "--out", str(results / ph),
-                             "--force", *scen],
-                            [h5, exp], [results / ph]))
+        if study:
+            stages.append(Stage(f"generate {ph}", "generate",
+                                ["generate", "--phantom", ph, "--out", str(data), "--figures",
+                                 str(results), "--quiet"],
+                                [cfg, data_file("beam_model.toml")], [h5]))
+            stages.append(Stage(f"optimize {ph}", "optimize",
+                                ["optimize", str(h5), "--method", "all", *budget, "--config",
+                                 str(exp), "--no-progress"],
+                                [h5, exp], [h5]))
+            stages.append(Stage(f"evaluate {ph} (study)", "evaluate",
+                                ["evaluate", str(h5), "--methods", "4dro,ipo,ipro,ipao",
+                                 "--predictor", "study", "--workers", str(workers), "--out",
+                                 str(results / ph), "--force", *scen],
+                                [h5, exp], [results / ph]))
         stages.extend(_ablation_stages(ph, h5, exp, workers, results, ablations or [],
                                        20 if quick else ablation_scenarios))
         stages.extend(_data_ablation_stages(ph, h5, exp, workers, data, results,
