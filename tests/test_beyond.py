@@ -456,6 +456,17 @@ def test_extend_an_existing_file_keeps_its_plans(tiny_planned, tmp_path):
     for a, b in zip(before.dose_influence, after.dose_influence, strict=True):
         assert (a != b).nnz == 0
     np.testing.assert_array_equal(read_plan(path, "4dro").weights, read_plan(tiny_planned, "4dro").weights)
+    # the runner's stack of all 12 phases shares the 10-phase stack's memory (no second copy)
+    from ipao.core.config import default_experiment_path
+    from ipao.evaluate.runner import RunSpec, load_context
+
+    ctx = load_context(RunSpec(str(path), str(default_experiment_path()), ("4dro", "ipao"), "period", 5,
+                               0, motion="irregular"))
+    full, amps = ctx.extended
+    assert amps == (1.15, 1.3) and full.n_phases == 12
+    assert np.shares_memory(full.data, ctx.stack.data)
+    for j in range(2):
+        assert (abs(full.phase_matrix(10 + j) - mats[j]) > 0).nnz == 0
     # the irregular model now delivers spots in the extra phases; its manifest says so
     evaluate_file(path, tmp_path / "out", n_scenarios=5, progress=False, motion="irregular",
                   methods=("4dro", "ipao"))

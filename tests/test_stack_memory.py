@@ -116,3 +116,25 @@ def test_restricted_rejects_spots_outside_the_stack(stored):
     stack = PhaseStack(data.dose_influence)
     with pytest.raises(ValueError):
         stack.restricted(np.array([0, data.n_spots]))
+
+
+def test_extra_amplitude_phases_are_read_into_the_same_buffers(tmp_path):
+    # make beyond on P114: a stack of all 10 + k phases must be a view, not a second copy
+    data = make_spot_data(n_spots_per_layer=20, n_layers=3, seed=12)
+    extra = [sp.csc_array(m * 1.5).astype(np.float32) for m in data.dose_influence[:2]]
+    path = write_spot_data(tmp_path / "x.h5", data, extra_dose=((1.15, 1.3), extra))
+    back = read_spot_data(path, extra_dose=True)
+    amps, mats = back.extra_dose
+    assert amps == (1.15, 1.3) and back.n_phases == 10
+    stack = PhaseStack(back.dose_influence)
+    full = PhaseStack(back.dose_influence + list(mats))
+    assert full.n_phases == 12
+    assert np.shares_memory(full.data, stack.data) and np.shares_memory(full.indices, stack.indices)
+    assert np.shares_memory(full.data, mats[1].data)
+    for j, m in enumerate(extra):
+        assert (abs(full.phase_matrix(10 + j) - m) > 0).nnz == 0
+    # the 10 phases read with the extras are the ones read without them
+    plain = PhaseStack(read_spot_data(path).dose_influence)
+    np.testing.assert_array_equal(plain.data, stack.data)
+    np.testing.assert_array_equal(plain.indptr, stack.indptr)
+    assert read_spot_data(path).extra_dose is None

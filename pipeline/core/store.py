@@ -96,6 +96,10 @@ class SpotData:
     roi_masks: dict[str, np.ndarray] | None = None
     density: np.ndarray | None = None
     provenance: dict[str, Any] = field(default_factory=dict)
+    #: ``(amplitudes, matrices)`` of the extra-amplitude phases when read with
+    #: ``read_spot_data(extra_dose=True)`` (else None); not written by :func:`write_spot_data`,
+    #: which takes them as its own argument
+    extra_dose: tuple | None = None
 
     @property
     def n_voxels(self) -> int:
@@ -261,47 +265,31 @@ def read_extra_dose(path: str | Path, matrices: bool = True) -> tuple[tuple[floa
 
     Phase ``N_PHASES + j`` is the anatomy at ``amplitudes[j]`` (beyond phase 0, end-inhale;
     docs/method.md §3.7). Files without ``/dose_extra`` (all older ones) give ``((), [])``.
-    ``matrices=False`` reads the amplitudes only.
+    ``matrices=False`` reads the amplitudes only. To read them with the phases, in one buffer,
+    use ``read_spot_data(path, extra_dose=True)``.
     """
     src = str(path)
     with open_h5(path) as h5:
-        if EXTRA_DOSE_GROUP not in h5:
-            return (), []
-        g = _group(h5, EXTRA_DOSE_GROUP, src)
-        amps = typed_attr(g, "amplitudes", src, EXTRA_DOSE_GROUP, "float", None)
-        amps = tuple(float(a) for a in np.atleast_1d(amps))
-        if len(amps) > MAX_EXTRA_AMPLITUDES or (amps and (amps[0] <= 0.9 or np.any(np.diff(amps) <= 0))):
-            raise StoreError(f"{src}: '/{EXTRA_DOSE_GROUP}' amplitudes {amps} must increase strictly "
-                             f"from above 0.9 (at most {MAX_EXTRA_AMPLITUDES})")
-        if not matrices:
+        amps = _extra_amplitudes(h5, src)
+        if not matrices or not amps:
             return amps, []
         n_vox = int(_dataset(h5, "voxels/index", src, 1, "int").size)
         n_spots = int(_dataset(h5, "spots/field", src, 1, "int").size)
-        mats = [_read_extra_matrix(h5, f"{EXTRA_DOSE_GROUP}/amp_{j:02d}", n_vox, n_spots, src)
-                for j in range(len(amps))]
-        return amps, mats
+        keys = [f"{EXTRA_DOSE_GROUP}/amp_{j:02d}" for j in range(len(amps))]
+        return amps, _read_matrices(h5, keys, n_vox, n_spots, src)
 
 
-def _read_extra_matrix(h5: h5py.File, key: str, n_vox: int, n_spots: int, src: str) -> sp.csc_array:
-    """One extra-amplitude CSC matrix, with the checks of the phase matrices (kept apart from
-    the phases' reader, which is tuned for memory)."""
-    g = _group(h5, key, src)
-    shape = tuple(typed_attr(g, "shape", src, key, "int", (2,), lo=0).tolist())
-    if shape != (n_vox, n_spots):
-        raise StoreError(f"{src}: '/{key}' has shape {shape}, expected ({n_vox}, {n_spots})")
-    _check_matrix_layout(h5, key, src)
-    data = np.asarray(h5[key + "/data"][()])
-    indices = np.asarray(h5[key + "/indices"][()])
-    indptr = np.asarray(h5[key + "/indptr"][()])
-    if indptr.size != n_spots + 1 or indptr[0] != 0 or indptr[-1] != data.size \
-            or indices.size != data.size or np.any(np.diff(indptr) < 0):
-        raise StoreError(f"{src}: '/{key}' is not a valid CSC matrix (indptr/indices/data disagree)")
-    if indices.size and (indices.min() < 0 or indices.max() >= n_vox):
-        raise StoreError(f"{src}: '/{key}/indices' has row indices outside 0..{n_vox - 1}")
-    if not np.all(np.isfinite(data)) or np.any(data < 0):
-        raise StoreError(f"{src}: '/{key}/data' has NaN/Inf or negative entries")
-    return sp.csc_array((data, indices.astype(np.int32, copy=False), indptr.astype(np.int64, copy=False)),
-                        shape=shape)
+def _extra_amplitudes(h5: h5py.File, src: str) -> tuple[float, ...]:
+    """The amplitudes of ``/dose_extra``, checked; ``()`` when the file has none."""
+    if EXTRA_DOSE_GROUP not in h5:
+        return ()
+    g = _group(h5, EXTRA_DOSE_GROUP, src)
+    amps = typed_attr(g, "amplitudes", src, EXTRA_DOSE_GROUP, "float", None)
+    amps = tuple(float(a) for a in np.atleast_1d(amps))
+    if len(amps) > MAX_EXTRA_AMPLITUDES or (amps and (amps[0] <= 0.9 or np.any(np.diff(amps) <= 0))):
+        raise StoreError(f"{src}: '/{EXTRA_DOSE_GROUP}' amplitudes {amps} must increase strictly "
+                         f"from above 0.9 (at most {MAX_EXTRA_AMPLITUDES})")
+    return amps
 
 
 def plans_dir(path: str | Path) -> Path:
@@ -590,16 +578,16 @@ def _attr(obj, key: str, src: str, where: str):
     return obj.attrs[key]
 
 
-def _read_matrices(h5: h5py.File, n_phases: int, n_vox: int, n_spots: int,
+def _read_matrices(h5: h5py.File, keys: list[str], n_vox: int, n_spots: int,
                    src: str) -> list[sp.csc_array]:
-    """Every phase's matrix, read into one float32 and one int32 buffer, phase after phase.
+    """The CSC matrices of the groups ``keys`` (phases, then any extra-amplitude phases), read
+    into one float32 and one int32 buffer, one after the other.
 
     The matrices returned are views on consecutive slices of those buffers, so that
     :class:`ipao.dose.products.PhaseStack` can use them as they are: a stack built from
     separately read phases held the file twice while it was copied (P114: 4.1 GB of
-    matrices, 12 GB peak per evaluate worker). Each phase is validated before the next is read.
+    matrices, 12 GB peak per evaluate worker). Each matrix is validated before the next is read.
     """
-    keys = [f"dose/phase_{p:02d}" for p in range(n_phases)]
     sizes = []
     for key in keys:
         _check_matrix_layout(h5, key, src)
@@ -676,7 +664,8 @@ def _check_matrix_layout(h5: h5py.File, key: str, src: str) -> None:
             raise StoreError(f"{src}: '/{key}/{name}' has {obj.ndim} dimensions, expected 1")
 
 
-def read_spot_data(path: str | Path, matrices: bool = True, extras: bool = False) -> SpotData:
+def read_spot_data(path: str | Path, matrices: bool = True, extras: bool = False,
+                   extra_dose: bool = False) -> SpotData:
     """Read and validate a spot-data file.
 
     Parameters
@@ -686,6 +675,10 @@ def read_spot_data(path: str | Path, matrices: bool = True, extras: bool = False
         Load the dose-influence matrices (else ``dose_influence`` is empty; shapes still checked).
     extras : bool
         Also load the optional density and full-grid ROI masks (for pictures).
+    extra_dose : bool
+        With ``matrices``, also load the extra-amplitude phases (``/dose_extra``) into
+        ``data.extra_dose``, in the same buffers right after the phases, so that a stack of all
+        10 + k phases is a view too (P114: 0.8 GB more instead of a second 4.7 GB copy).
     """
     src = str(path)
     with open_h5(path) as h5:
@@ -712,8 +705,14 @@ def read_spot_data(path: str | Path, matrices: bool = True, extras: bool = False
             raise StoreError(f"{src}: '/dose' has {len(dose_groups)} phase matrices, "
                              f"'/motion' says n_phases = {n_phases}")
         n_spots = len(spots)
+        extra_amps: tuple[float, ...] = ()
         if matrices:
-            mats = _read_matrices(h5, n_phases, n_vox, n_spots, src)
+            keys = [f"dose/phase_{p:02d}" for p in range(n_phases)]
+            if extra_dose:
+                extra_amps = _extra_amplitudes(h5, src)
+                keys += [f"{EXTRA_DOSE_GROUP}/amp_{j:02d}" for j in range(len(extra_amps))]
+            mats = _read_matrices(h5, keys, n_vox, n_spots, src)
+            mats, extra_mats = mats[:n_phases], mats[n_phases:]
         else:
             mats = []
             for p in range(n_phases):
@@ -737,6 +736,8 @@ def read_spot_data(path: str | Path, matrices: bool = True, extras: bool = False
                                         (None,), default=np.zeros(0)),
             provenance={k: _plain_attr(v) for k, v in _safe_attrs(h5)},
         )
+        if matrices and extra_dose:
+            data.extra_dose = (extra_amps, extra_mats)
         if extras:
             if "density" in g:
                 data.density = _dataset(h5, "geometry/density", src, 4, "float")

@@ -150,6 +150,9 @@ class WorkerContext:
     sampler: CycleSampler
     objset: ObjectiveSet
     dvh_grid_gy: np.ndarray
+    #: the stack of all 10 + k phases and the k extra amplitudes (loaded for motion other than
+    #: the study's when the file has ``/dose_extra``; it shares ``stack``'s buffers), else None
+    extended: tuple[PhaseStack, tuple[float, ...]] | None = None
 
     def scenario(self, index: int) -> BreathingScenario:
         """Scenario ``index`` (-1 = the nominal scenario)."""
@@ -165,16 +168,23 @@ _LOADED: tuple[tuple, WorkerContext] | None = None
 def load_context(spec: RunSpec) -> WorkerContext:
     """Load (once per process) the spot data, plans and objective for ``spec``."""
     global _LOADED
-    key = (spec.spot_file, spec.config_file, spec.methods, spec.ipao_start)
+    with_extra = spec.motion != "study"  # only motion beyond the study's needs extra phases
+    key = (spec.spot_file, spec.config_file, spec.methods, spec.ipao_start, with_extra)
     if _LOADED is not None and _LOADED[0] == key:
         return _LOADED[1]
     _LOADED = None  # free the previous file's matrices before loading the next
     from ..model.delivery import scenario_cover_ms
 
     cfg = load_experiment_config(spec.config_file)
-    data = read_spot_data(spec.spot_file)
+    data = read_spot_data(spec.spot_file, extra_dose=with_extra)
     stack = PhaseStack(data.dose_influence)
     data.dose_influence = [stack.phase_matrix(p) for p in range(stack.n_phases)]
+    extended = None
+    if data.extra_dose is not None and data.extra_dose[0]:
+        amps, mats = data.extra_dose
+        # the extra matrices lie right after the phases in the same buffers: a view, no copy
+        extended = (PhaseStack(data.dose_influence + list(mats)), tuple(amps))
+    data.extra_dose = None
     plans, plan_spots = {}, {}
     for m in spec.methods:
         p = read_plan(spec.spot_file, spec.ipao_start if m == "ipao" else m, data.n_spots)
@@ -188,7 +198,8 @@ def load_context(spec: RunSpec) -> WorkerContext:
     sampler = CycleSampler(data.mean_period_s, data.sd_period_s, cfg.breathing, spec.seed, data.name)
     ctx = WorkerContext(cfg, data, stack, plans, plan_spots, cover, sampler,
                         ObjectiveSet.from_spot_data(cfg, data),
-                        dvh_grid(cfg.evaluation.dvh_max_gy, cfg.evaluation.dvh_step_gy))
+                        dvh_grid(cfg.evaluation.dvh_max_gy, cfg.evaluation.dvh_step_gy),
+                        extended)
     _warm_up_layer_solver(ctx)
     _LOADED = (key, ctx)
     return ctx
@@ -204,7 +215,6 @@ def _beyond_models(spec: RunSpec, ctx: WorkerContext) -> tuple:
     timing), and the phase stack with the file's extra-amplitude phases after the 10 (motion
     other than the study's only; else ``ctx.stack`` and ())."""
     global _MODELS
-    from ..core.store import read_extra_dose
     from ..model.delivery import TimingSampler
     from ..model.motion import IrregularSampler, RecordedScenarios, read_motion_trace
 
@@ -224,11 +234,8 @@ def _beyond_models(spec: RunSpec, ctx: WorkerContext) -> tuple:
     timing = (TimingSampler(cfg.timing_uncertainty, cfg.timing.energy_switch_ms, data.name)
               if spec.timing == "uncertain" else None)
     stack, extra = ctx.stack, ()
-    if spec.motion != "study":
-        _MODELS = None  # free a previous extended stack first
-        extra, mats = read_extra_dose(spec.spot_file)
-        if extra:  # a second stack of all 10 + k phases (memory: the matrices once more)
-            stack = PhaseStack([ctx.stack.phase_matrix(p) for p in range(ctx.stack.n_phases)] + mats)
+    if spec.motion != "study" and ctx.extended is not None:
+        stack, extra = ctx.extended
     _MODELS = (key, (source, timing, stack, tuple(extra)))
     return _MODELS[1]
 
