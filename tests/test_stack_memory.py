@@ -138,3 +138,82 @@ def test_extra_amplitude_phases_are_read_into_the_same_buffers(tmp_path):
     np.testing.assert_array_equal(plain.data, stack.data)
     np.testing.assert_array_equal(plain.indptr, stack.indptr)
     assert read_spot_data(path).extra_dose is None
+
+
+def test_streamed_phases_are_written_one_at_a_time_and_equal_a_list_write(tmp_path):
+    import dataclasses
+    import gc
+    import weakref
+
+    data = make_spot_data(n_spots_per_layer=20, n_layers=3, seed=13)
+    mats = [sp.csc_array(m).astype(np.float32) for m in data.dose_influence]
+    alive = []
+
+    def phases():
+        for m in mats:
+            gc.collect()
+            alive.append(sum(r() is not None for r in refs))  # earlier phases still held
+            c = m.copy()
+            refs.append(weakref.ref(c))
+            yield c
+            del c  # the generator's own reference; what is left is the writer's
+
+    refs: list = []
+    shell = dataclasses.replace(data, dose_influence=[])
+    streamed = write_spot_data(tmp_path / "s.h5", shell, phases=phases())
+    assert alive == [0] * 10  # the writer keeps no phase once it is written
+    listed = write_spot_data(tmp_path / "l.h5", data)
+    a, b = read_spot_data(streamed), read_spot_data(listed)
+    for x, y in zip(a.dose_influence, b.dose_influence, strict=True):
+        assert (x != y).nnz == 0
+    assert a.provenance == b.provenance
+
+
+@pytest.mark.parametrize("n, bad, message", [(9, None, "9 phase matrices"),
+                                             (11, None, "more than 10"),
+                                             (10, 4, "phase 4 has NaN")])
+def test_a_bad_phase_stream_leaves_no_file(tmp_path, n, bad, message):
+    import dataclasses
+
+    from ipao.core.errors import StoreError
+
+    data = make_spot_data(n_spots_per_layer=10, n_layers=2, seed=14)
+    asked = []
+
+    def phases():
+        for p in range(n):
+            asked.append(p)
+            m = sp.csc_array(data.dose_influence[p % 10]).astype(np.float32)
+            if p == bad:
+                m.data[0] = np.nan
+            yield m
+
+    out = tmp_path / "bad.h5"
+    with pytest.raises(StoreError, match=message):
+        write_spot_data(out, dataclasses.replace(data, dose_influence=[]), phases=phases())
+    assert not out.exists() and not list(tmp_path.iterdir())
+    if bad is not None:
+        assert asked[-1] == bad  # stopped at the bad phase, without computing the rest
+
+
+def test_generate_holds_at_most_two_phases(monkeypatch, tmp_path):
+    # the reference phase (the OAR check's uniform start needs it first) and the current one
+    import gc
+    import weakref
+
+    import ipao.dose.generate as gen
+
+    real = gen.phase_matrix
+    refs, alive = [], []
+
+    def counted(*args, **kwargs):
+        gc.collect()
+        alive.append(sum(r() is not None for r in refs))
+        m = real(*args, **kwargs)
+        refs.append(weakref.ref(m))
+        return m
+
+    monkeypatch.setattr(gen, "phase_matrix", counted)
+    path, report = gen.generate_phantom("tiny", tmp_path, progress=False)
+    assert len(alive) == 10 and max(alive) <= 1, alive
+    assert report.oar_d2_percent["CTV"] > 100 and all(n > 0 for n in report.nnz)

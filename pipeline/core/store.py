@@ -16,7 +16,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -151,22 +151,28 @@ def _write_attrs(obj, attrs: dict[str, Any]) -> None:
 
 
 def write_spot_data(path: str | Path, data: SpotData, compression: str | None = None,
-                    extra_dose: tuple | None = None) -> Path:
+                    extra_dose: tuple | None = None, phases: Iterable | None = None) -> Path:
     """Write ``data`` to ``path`` atomically in the documented layout; returns the path.
 
     The data are validated first (same checks as reading), so an inconsistent object never
     reaches the disk. ``extra_dose``: ``(amplitudes, matrices)`` of the extra-amplitude phases
     (docs/data-format.md, ``/dose_extra``; read with :func:`read_extra_dose`).
+
+    ``phases``: the phase matrices in phase order, when they are not ``data.dose_influence``:
+    an iterable consumed one matrix at a time, each validated and written before the next is
+    asked for, so that the caller need hold one phase only (``generate`` on P114 held all ten,
+    4.1 GB, before writing). The file attributes are written after the last phase, so a
+    generator may still add to ``data.provenance``. Fewer or more than 10 phases, or a bad
+    matrix, raise :class:`StoreError` and leave no file.
     """
-    validate_spot_data(data, str(path))
+    streamed = phases is not None
+    validate_spot_data(data, str(path), n_phases=N_PHASES if streamed else None,
+                       matrices=not streamed)
     if extra_dose is not None:
         _check_extra_dose(extra_dose, data, str(path))
     path = Path(path)
+    src = str(path)
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as h5:
-        h5.attrs["format"] = FORMAT_NAME
-        h5.attrs["schema_version"] = SCHEMA_VERSION
-        h5.attrs["name"] = data.name
-        _write_attrs(h5, {k: v for k, v in data.provenance.items() if k not in ("format", "schema_version", "name")})
         g = h5.create_group("geometry")
         g.attrs["grid_shape"] = np.asarray(data.grid_shape, dtype=np.int64)
         g.attrs["voxel_size_cm"] = float(data.voxel_size_cm)
@@ -185,7 +191,7 @@ def write_spot_data(path: str | Path, data: SpotData, compression: str | None = 
         for name, rows in data.rois.items():
             r.create_dataset(name, data=np.asarray(rows, dtype=np.int64))
         m = h5.create_group("motion")
-        m.attrs["n_phases"] = data.n_phases
+        m.attrs["n_phases"] = N_PHASES if streamed else data.n_phases
         m.attrs["reference_phase"] = int(data.reference_phase)
         m.attrs["mean_period_s"] = float(data.mean_period_s)
         m.attrs["sd_period_s"] = float(data.sd_period_s)
@@ -198,17 +204,34 @@ def write_spot_data(path: str | Path, data: SpotData, compression: str | None = 
         s.attrs["field_angles_deg"] = np.asarray(data.field_angles_deg, dtype=np.float64)
         d = h5.create_group("dose")
         d.attrs["unit"] = "Gy/MU"
-        for phase, mat in enumerate(data.dose_influence):
-            mat = sp.csc_array(mat)
-            pg = d.create_group(f"phase_{phase:02d}")
-            pg.attrs["shape"] = np.asarray(mat.shape, dtype=np.int64)
-            pg.create_dataset("data", data=mat.data.astype(np.float32), compression=compression)
-            pg.create_dataset("indices", data=mat.indices.astype(np.int32), compression=compression)
-            pg.create_dataset("indptr", data=mat.indptr.astype(np.int64))
+        n = 0  # not enumerate(): its reused result tuple would hold the last matrix
+        for mat in phases if streamed else data.dose_influence:
+            if n >= N_PHASES:
+                raise StoreError(f"{src}: more than {N_PHASES} phase matrices")
+            if streamed:
+                _validate_matrix(n, mat, data.n_voxels, data.n_spots, src)
+            _write_matrix(d.create_group(f"phase_{n:02d}"), mat, compression)
+            del mat  # a generator's matrix can go before the next is computed
+            n += 1
+        if n != N_PHASES:
+            raise StoreError(f"{src}: {n} phase matrices, expected {N_PHASES}")
         if extra_dose is not None and len(extra_dose[0]):
             _write_extra_group(h5, *extra_dose, compression)
         h5.create_group("plans")
+        h5.attrs["format"] = FORMAT_NAME
+        h5.attrs["schema_version"] = SCHEMA_VERSION
+        h5.attrs["name"] = data.name
+        _write_attrs(h5, {k: v for k, v in data.provenance.items() if k not in ("format", "schema_version", "name")})
     return path
+
+
+def _write_matrix(group: h5py.Group, mat, compression: str | None) -> None:
+    """One CSC matrix in ``group`` (float32 data, int32 row indices, int64 pointers)."""
+    mat = sp.csc_array(mat)
+    group.attrs["shape"] = np.asarray(mat.shape, dtype=np.int64)
+    group.create_dataset("data", data=mat.data.astype(np.float32), compression=compression)
+    group.create_dataset("indices", data=mat.indices.astype(np.int32), compression=compression)
+    group.create_dataset("indptr", data=mat.indptr.astype(np.int64))
 
 
 def _write_extra_group(h5: h5py.File, amps, mats, compression: str | None = None) -> None:
@@ -220,13 +243,9 @@ def _write_extra_group(h5: h5py.File, amps, mats, compression: str | None = None
     xg.attrs["half"] = "falling"
     xg.attrs["unit"] = "Gy/MU"
     for j, (amp, mat) in enumerate(zip(amps, mats, strict=True)):
-        mat = sp.csc_array(mat)
         pg = xg.create_group(f"amp_{j:02d}")
-        pg.attrs["shape"] = np.asarray(mat.shape, dtype=np.int64)
         pg.attrs["amplitude"] = float(amp)
-        pg.create_dataset("data", data=mat.data.astype(np.float32), compression=compression)
-        pg.create_dataset("indices", data=mat.indices.astype(np.int32), compression=compression)
-        pg.create_dataset("indptr", data=mat.indptr.astype(np.int64))
+        _write_matrix(pg, mat, compression)
 
 
 def add_extra_dose(path: str | Path, amplitudes, matrices) -> Path:
@@ -770,8 +789,12 @@ def _safe_attrs(obj) -> list[tuple[str, Any]]:
     return out
 
 
-def validate_spot_data(data: SpotData, src: str, n_phases: int | None = None) -> None:
-    """Check the consistency of a :class:`SpotData`; raise :class:`StoreError` naming the problem."""
+def validate_spot_data(data: SpotData, src: str, n_phases: int | None = None,
+                       matrices: bool = True) -> None:
+    """Check the consistency of a :class:`SpotData`; raise :class:`StoreError` naming the problem.
+
+    ``matrices=False`` leaves ``data.dose_influence`` out (a writer streaming the phases checks
+    each one with :func:`_validate_matrix` as it comes)."""
     n_phases = data.n_phases if n_phases is None else n_phases
     if n_phases != N_PHASES:
         raise StoreError(f"{src}: {n_phases} phases, expected {N_PHASES}")
@@ -832,15 +855,23 @@ def validate_spot_data(data: SpotData, src: str, n_phases: int | None = None) ->
             and data.mean_period_s - 2 * data.sd_period_s >= MIN_PERIOD_S):
         raise StoreError(f"{src}: motion periods must satisfy mean - 2*sd >= {MIN_PERIOD_S} s, sd >= 0 "
                          f"(got {data.mean_period_s}, {data.sd_period_s})")
-    for p, mat in enumerate(data.dose_influence):
-        if mat.shape != (vi.size, n):
-            raise StoreError(f"{src}: dose matrix of phase {p} has shape {mat.shape}, expected "
-                             f"(voxels, spots) = ({vi.size}, {n})")
-        d = sp.csc_array(mat).data
-        if not np.all(np.isfinite(d)):
-            raise StoreError(f"{src}: dose matrix of phase {p} has NaN/Inf entries")
-        if np.any(d < 0):
-            raise StoreError(f"{src}: dose matrix of phase {p} has negative entries")
+    if matrices:
+        for p, mat in enumerate(data.dose_influence):
+            _validate_matrix(p, mat, vi.size, n, src)
+
+
+def _validate_matrix(phase: int, mat, n_vox: int, n_spots: int, src: str) -> None:
+    """Shape, finiteness and sign of one phase's dose matrix (:class:`StoreError` otherwise)."""
+    if not sp.issparse(mat) and not isinstance(mat, np.ndarray):
+        raise StoreError(f"{src}: dose matrix of phase {phase} is not a matrix ({type(mat).__name__})")
+    if mat.shape != (n_vox, n_spots):
+        raise StoreError(f"{src}: dose matrix of phase {phase} has shape {mat.shape}, expected "
+                         f"(voxels, spots) = ({n_vox}, {n_spots})")
+    d = sp.csc_array(mat).data
+    if not np.all(np.isfinite(d)):
+        raise StoreError(f"{src}: dose matrix of phase {phase} has NaN/Inf entries")
+    if np.any(d < 0):
+        raise StoreError(f"{src}: dose matrix of phase {phase} has negative entries")
 
 
 def list_plans(path: str | Path) -> list[str]:

@@ -128,38 +128,63 @@ def nominal_oar_d2(data, experiment=None, weights: np.ndarray | None = None) -> 
     scenario (A = 1, n = 2, tau = mu_tau, docs/method.md §3.6) gives each spot its phase from
     its start time; the dose is the phase-mixed sum (docs/method.md §4.1).
     """
-    from ..core.config import load_experiment_config
-    from ..model.delivery import field_durations_ms, spot_start_times
-    from ..model.motion import nominal_scenario
-    from .products import PhaseStack
+    acc = NominalDose(data.spots, data.rois, data.voxel_volume, data.mean_period_s,
+                      data.dose_influence[data.reference_phase], experiment, weights)
+    for p, m in enumerate(data.dose_influence):
+        acc.add(p, m)
+    return acc.d2_percent()
 
-    cfg = experiment if experiment is not None else load_experiment_config()
-    # one phase at a time: a stack of all phases would copy matrices that generate holds as
-    # separate arrays (P114: 4 GB); a one-phase stack is a view
-    phase_stacks = [PhaseStack([m]) for m in data.dose_influence]
-    sp_ = data.spots
-    n = data.n_spots
-    if weights is None:
-        ctv = data.rois["CTV"]
-        d1 = phase_stacks[data.reference_phase].dose(0, np.ones(n))
-        v = data.voxel_volume[ctv]
-        mean = float(np.dot(v, d1[ctv]) / v.sum())
-        weights = np.full(n, max(cfg.prescription_gy / mean, cfg.min_spot_weight_mu))
-    x = np.asarray(weights, float)
-    need = field_durations_ms(x, sp_.field, sp_.layer, sp_.y_cm, sp_.z_cm, cfg.timing)
-    cover = 1.5 * need + 4000.0 * data.mean_period_s
-    sc = nominal_scenario(data.mean_period_s, cover, cfg.breathing)
-    t = spot_start_times(x, sp_.field, sp_.layer, sp_.y_cm, sp_.z_cm, cfg.timing)
-    phases = sc.phase_at(sp_.field, t).astype(np.int64)
-    dose = np.zeros(data.n_voxels)
-    for p, st in enumerate(phase_stacks):
-        spots = np.flatnonzero(phases == p)
-        st.dose(0, x[spots], spots, out=dose)
-    out = {}
-    for roi in ("heart", "esophagus", "CTV"):
-        rows = data.rois[roi]
-        out[roi] = 100.0 * d2_gy(dose[rows], data.voxel_volume[rows]) / cfg.prescription_gy
-    return out
+
+class NominalDose:
+    """The nominal-scenario dose of a plan, summed one phase matrix at a time.
+
+    ``generate`` computes the phases one after the other and writes each before the next
+    (P114: one 0.4 GB phase in memory instead of all ten, 4.1 GB); this sums the dose of the
+    OAR check (:func:`nominal_oar_d2`) as they come. The uniform start's weight needs the
+    reference phase's matrix first (``reference_matrix``), because the spots' delivery times,
+    hence their phases, depend on the weights.
+    """
+
+    def __init__(self, spots, rois: dict[str, np.ndarray], voxel_volume: np.ndarray,
+                 mean_period_s: float, reference_matrix, experiment=None,
+                 weights: np.ndarray | None = None):
+        from ..core.config import load_experiment_config
+        from ..model.delivery import field_durations_ms, spot_start_times
+        from ..model.motion import nominal_scenario
+        from .products import PhaseStack
+
+        cfg = experiment if experiment is not None else load_experiment_config()
+        self.cfg, self.rois, self.voxel_volume = cfg, rois, np.asarray(voxel_volume, float)
+        n = len(spots)
+        if weights is None:
+            ctv = rois["CTV"]
+            d1 = PhaseStack([reference_matrix]).dose(0, np.ones(n))
+            v = self.voxel_volume[ctv]
+            mean = float(np.dot(v, d1[ctv]) / v.sum())
+            weights = np.full(n, max(cfg.prescription_gy / mean, cfg.min_spot_weight_mu))
+        self.x = np.asarray(weights, float)
+        sp_ = spots
+        need = field_durations_ms(self.x, sp_.field, sp_.layer, sp_.y_cm, sp_.z_cm, cfg.timing)
+        cover = 1.5 * need + 4000.0 * mean_period_s
+        sc = nominal_scenario(mean_period_s, cover, cfg.breathing)
+        t = spot_start_times(self.x, sp_.field, sp_.layer, sp_.y_cm, sp_.z_cm, cfg.timing)
+        self.phases = sc.phase_at(sp_.field, t).astype(np.int64)
+        self.dose = np.zeros(self.voxel_volume.size)
+
+    def add(self, phase: int, matrix) -> None:
+        """Add the dose of the spots delivered in ``phase`` (its (rows, spots) matrix, Gy/MU)."""
+        from .products import PhaseStack
+
+        spots = np.flatnonzero(self.phases == phase)
+        PhaseStack([matrix]).dose(0, self.x[spots], spots, out=self.dose)
+
+    def d2_percent(self) -> dict[str, float]:
+        """Heart, esophagus and CTV D2 of the summed dose, % of the prescription."""
+        out = {}
+        for roi in ("heart", "esophagus", "CTV"):
+            rows = self.rois[roi]
+            out[roi] = 100.0 * d2_gy(self.dose[rows], self.voxel_volume[rows]) / self.cfg.prescription_gy
+        return out
 
 
 def dose_rows(phantom: Phantom) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
@@ -256,17 +281,6 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
                             calibration=dict(phantom.calibration), motion_factor=factor)
     report.build_seconds = time.perf_counter() - t0
 
-    matrices = []
-    bar = tqdm(total=N_PHASES, desc=f"generate {cfg.name}", unit="phase", disable=not progress)
-    for s in range(N_PHASES):
-        ts = time.perf_counter()
-        mat = phase_matrix(phantom, plan, s, voxel_index, bm, rsp=rsp[s], rel_cutoff=rel_cutoff)
-        matrices.append(mat)
-        report.nnz.append(int(mat.nnz))
-        report.phase_seconds.append(time.perf_counter() - ts)
-        bar.set_postfix(nnz=f"{mat.nnz:,d}")
-        bar.update(1)
-    bar.close()
     extra = _extra_phase_matrices(phantom, plan, voxel_index, bm, rel_cutoff, extra_amplitudes)
 
     prov = {"stage": "generate", "phantom": cfg.name, "phantom_config": str(cfg.source),
@@ -278,28 +292,60 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
         prov[f"calibration_{k}"] = v if isinstance(v, str | int) else float(v)
     for m in report.matches:
         prov[f"match_{m.name.split(' ')[0].lower()}"] = float(m.value)
+    if extra_amplitudes:
+        prov["extra_amplitudes"] = ",".join(f"{a:g}" for a in extra_amplitudes)
     data = SpotData(
         name=cfg.name, grid_shape=tuple(int(n) for n in phantom.grid.shape),
         voxel_size_cm=float(phantom.grid.voxel_size_cm),
         origin_cm=tuple(float(o) for o in phantom.grid.origin_cm),
         voxel_index=voxel_index,
         voxel_volume=np.full(voxel_index.size, phantom.grid.voxel_volume_cm3),
-        rois=rois, spots=plan.spot_table(), dose_influence=matrices,
+        rois=rois, spots=plan.spot_table(), dose_influence=[],
         reference_phase=int(phantom.reference_phase),
         mean_period_s=float(cfg.patient.mean_period_s), sd_period_s=float(cfg.patient.sd_period_s),
         field_angles_deg=np.asarray(plan.gantry_deg, float),
         roi_masks={k: np.asarray(v, bool) for k, v in masks.items()},
         density=np.stack([phantom.density(s) for s in range(N_PHASES)]).astype(np.float32),
         provenance=provenance(**prov))
-    if oar_check:
-        report.oar_d2_percent = nominal_oar_d2(data)
-        for k, v in report.oar_d2_percent.items():
-            data.provenance[f"uniform_start_nominal_d2_percent_{k.lower()}"] = float(v)
+
+    report.nnz = [0] * N_PHASES
+    report.phase_seconds = [0.0] * N_PHASES
+    bar = tqdm(total=N_PHASES, desc=f"generate {cfg.name}", unit="phase", disable=not progress)
+
+    def compute(s: int):
+        ts = time.perf_counter()
+        mat = phase_matrix(phantom, plan, s, voxel_index, bm, rsp=rsp[s], rel_cutoff=rel_cutoff)
+        report.nnz[s] = int(mat.nnz)
+        report.phase_seconds[s] = time.perf_counter() - ts
+        bar.set_postfix(nnz=f"{mat.nnz:,d}")
+        bar.update(1)
+        return mat
+
+    def phases():
+        # one phase in memory at a time (plus the reference phase, which the OAR check's
+        # uniform start needs first); each is written before the next is computed
+        ref = data.reference_phase
+        ref_mat = compute(ref)
+        oar = NominalDose(data.spots, rois, data.voxel_volume, data.mean_period_s, ref_mat) \
+            if oar_check else None
+        for s in range(N_PHASES):
+            mat = ref_mat if s == ref else compute(s)
+            if s == ref:
+                ref_mat = None
+            if oar is not None:
+                oar.add(s, mat)
+            yield mat
+            del mat
+        bar.close()
+        if oar is not None:
+            report.oar_d2_percent = oar.d2_percent()
+            for k, v in report.oar_d2_percent.items():
+                data.provenance[f"uniform_start_nominal_d2_percent_{k.lower()}"] = float(v)
+
     stem = cfg.name if factor == 1.0 else f"{cfg.name}-m{factor:g}"
     out = Path(out_dir) / f"{stem}.h5"
-    if extra_amplitudes:
-        data.provenance["extra_amplitudes"] = ",".join(f"{a:g}" for a in extra_amplitudes)
-    path = write_spot_data(out, data, extra_dose=(extra_amplitudes, extra) if extra_amplitudes else None)
+    path = write_spot_data(out, data, extra_dose=(extra_amplitudes, extra) if extra_amplitudes else None,
+                           phases=phases())
     report.path = Path(path)
     report.file_bytes = Path(path).stat().st_size
     if figure_path is not None:
