@@ -65,6 +65,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: no spot data for {', '.join(missing)} in {data} (run `make reproduce` or "
               "`ipao generate` and `ipao optimize` first)", file=sys.stderr)
         return 2
+    from .core.store import read_extra_dose
+
+    for ph in args.phantoms:
+        # without extra-amplitude phases the irregular models clip amplitudes above end-inhale
+        # to phase 0 (docs/method.md §3.7): legitimate, but not what the published run used
+        if not read_extra_dose(data / f"{ph}.h5", matrices=False)[0]:
+            print(f"warning: {data / f'{ph}.h5'} has no extra-amplitude phases: the irregular "
+                  "models clip amplitudes above end-inhale to phase 0 (add them with `ipao "
+                  f"generate --phantom {ph} --extra-amplitudes 1.15,1.3 --extend "
+                  f"{data / f'{ph}.h5'}`)", file=sys.stderr, flush=True)
     results = args.results.resolve()
     stages = plan_beyond_stages(args.phantoms, args.scenarios, args.workers, data, results)
     stamps = results / "beyond" / ".stamps"

@@ -404,13 +404,15 @@ def test_generate_bad_extra_amplitudes_exit_2(tmp_path):
         assert not list(tmp_path.glob("*.h5"))
 
 
-def test_make_beyond_driver_end_to_end_on_tiny(tiny_planned, tmp_path):
+def test_make_beyond_driver_end_to_end_on_tiny(tiny_planned, tmp_path, capsys):
     from ipao.beyond import main
     from ipao.report.beyond import MODELS
 
     results = tmp_path / "results"
     assert main(["--phantoms", "tiny", "--scenarios", "3", "--workers", "1", "--data",
                  str(tiny_planned.parent), "--results", str(results)]) == 0
+    # the file has no extra-amplitude phases: the user is told, with the command that adds them
+    assert "has no extra-amplitude phases" in capsys.readouterr().err
     table = pd.read_csv(results / "beyond" / "beyond.csv", comment="#")
     assert len(table) == len(MODELS) * 4 and set(table["scenarios"]) == {3}
     assert (results / "beyond" / "beyond.png").stat().st_size > 0
