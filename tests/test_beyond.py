@@ -417,7 +417,17 @@ def test_make_beyond_driver_end_to_end_on_tiny(tiny_planned, tmp_path, capsys):
     assert len(table) == len(MODELS) * 4 and set(table["scenarios"]) == {3}
     assert (results / "beyond" / "beyond.png").stat().st_size > 0
     ipao = table[table["method"] == "ipao"].set_index("model")
-    assert ipao.loc["study", "advantage_survives"] == pytest.approx(1.0)
+    # the share of the study model's advantage: 1 under the study model itself where there was
+    # one, NaN where IPAO had none to keep
+    for col, adv in (("advantage_survives", ipao.loc["study", "ipao_minus_ipro_d98_p5"]),
+                     ("iqr_advantage_survives", 1.0 - ipao.loc["study", "ipao_iqr_rel_ipro"])):
+        if adv > 0:
+            assert ipao.loc["study", col] == pytest.approx(1.0)
+            want = (ipao.loc["timing", "ipao_minus_ipro_d98_p5"] if col == "advantage_survives"
+                    else 1.0 - ipao.loc["timing", "ipao_iqr_rel_ipro"]) / adv
+            assert ipao.loc["timing", col] == pytest.approx(want, rel=1e-2)  # CSV: 4 decimals
+        else:
+            assert ipao[col].isna().all()
     # the table's numbers are those of the runs' scenario files (% of the 2 Gy prescription)
     runs = pd.read_csv(results / "beyond" / "tiny" / "scenarios_study-timing.csv", comment="#")
     d98 = 50.0 * runs[(runs.scenario >= 0) & (runs.method == "ipro")]["ctv_d98"].to_numpy()

@@ -63,7 +63,8 @@ MODELS = (
 )
 
 COLUMNS = ["phantom", "model", "method", "scenarios", "d98_p5", "d98_iqr", "d98_mean", "d2_mean",
-           "ipao_minus_ipro_d98_p5", "ipao_iqr_rel_ipro", "advantage_survives", "signal_correct",
+           "ipao_minus_ipro_d98_p5", "ipao_iqr_rel_ipro", "advantage_survives",
+           "iqr_advantage_survives", "signal_correct",
            "predicted_correct", "phase_off_1", "phase_off_2", "phase_off_3plus", "wrong_half",
            "solve_ms_p50", "solve_ms_p99", "delivery_time_mean_s"]
 #: Predictor-accuracy columns of layers_<run>.csv averaged into the table (IPAO rows).
@@ -98,6 +99,14 @@ def _model_rows(folder: Path, model: BeyondModel, models: dict) -> pd.DataFrame:
     return own
 
 
+def _share(value: float, study: float | None) -> float:
+    """``value / study``, the share of the study model's advantage left; NaN unless the study
+    model had an advantage (``study > 0``), since a share of none (or of a deficit) is no number."""
+    if study is None or not np.isfinite(study) or study <= 0.0:
+        return float("nan")
+    return float(value / study)
+
+
 def beyond_table(results_dir: str | Path, prescription_gy: float, phantoms: list[str],
                  models: tuple[BeyondModel, ...] = MODELS) -> pd.DataFrame:
     """The table of ``make beyond`` (% of prescription; accuracy a fraction; times ms, s).
@@ -106,7 +115,8 @@ def beyond_table(results_dir: str | Path, prescription_gy: float, phantoms: list
     sampled scenarios. Per model (on the IPAO row): IPAO's D98 p5 minus IPRO's (points),
     IPAO's D98 IQR over IPRO's, ``advantage_survives`` = that p5 difference over the same
     difference under the ``study`` model (1 = all of IPAO's advantage survives the added
-    uncertainty, 0 = none, < 0 = IPRO is better), the predictor's accuracy as in
+    uncertainty, 0 = none, < 0 = IPRO is better; NaN when the study model gave IPAO no p5
+    advantage), ``iqr_advantage_survives`` the same for the IQR advantage 1 - IQR ratio, the predictor's accuracy as in
     ``layers_<run>.csv`` (``signal_correct``: fraction of each re-optimized layer's spots whose
     predicted phase was right at the planned times; ``predicted_correct`` the same as
     delivered; ``phase_off_*``, ``wrong_half``; means over layers and scenarios) and the
@@ -134,16 +144,20 @@ def beyond_table(results_dir: str | Path, prescription_gy: float, phantoms: list
                                  "d2_mean": float(pct * d["ctv_d2"].mean()),
                                  "delivery_time_mean_s": float(d["delivery_time_s"].mean())}
             adv = stats["ipao"]["d98_p5"] - stats["ipro"]["d98_p5"]
+            iqr_rel = (stats["ipao"]["d98_iqr"] / stats["ipro"]["d98_iqr"]
+                       if stats["ipro"]["d98_iqr"] > 0 else float("nan"))
             if model.name == "study":
-                study_adv = adv
+                study_adv, study_iqr_rel = adv, iqr_rel
             lay = _read(folder / f"layers_{model.tag}.csv")
             tim = _read(folder / f"timings_{model.tag}.csv")
             lay, tim = lay[lay["scenario"] >= 0], tim[tim["scenario"] >= 0]
             stats["ipao"].update(
                 ipao_minus_ipro_d98_p5=adv,
-                ipao_iqr_rel_ipro=stats["ipao"]["d98_iqr"] / stats["ipro"]["d98_iqr"]
-                if stats["ipro"]["d98_iqr"] > 0 else float("nan"),
-                advantage_survives=adv / study_adv if study_adv not in (None, 0.0) else float("nan"),
+                ipao_iqr_rel_ipro=iqr_rel,
+                # a share of an advantage only exists where the study had one (P111's p5: no)
+                advantage_survives=_share(adv, study_adv),
+                iqr_advantage_survives=_share(1.0 - iqr_rel, None if study_adv is None
+                                              else 1.0 - study_iqr_rel),
                 **{k: float(lay[k].mean()) for k in ACCURACY},
                 solve_ms_p50=float(np.percentile(tim["solve_ms"], 50)),
                 solve_ms_p99=float(np.percentile(tim["solve_ms"], 99)))
