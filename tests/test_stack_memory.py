@@ -217,3 +217,24 @@ def test_generate_holds_at_most_two_phases(monkeypatch, tmp_path):
     path, report = gen.generate_phantom("tiny", tmp_path, progress=False)
     assert len(alive) == 10 and max(alive) <= 1, alive
     assert report.oar_d2_percent["CTV"] > 100 and all(n > 0 for n in report.nnz)
+
+
+@pytest.mark.parametrize("restrict", [False, True])
+def test_row_restricted_stack_equals_scipy_row_slicing(stored, restrict):
+    # RobustRows (IPRO, 4DRO) builds it once per optimize run; it must be the old construction
+    # (scipy row slicing of every phase, then a stack) entry for entry, in the same order
+    _, path = stored
+    stack = PhaseStack(read_spot_data(path).dose_influence)
+    if restrict:
+        stack = stack.restricted(np.array([0, 3, 4, 7, 12, 13, 19, 25, 40, 59]))
+    rng = np.random.default_rng(5)
+    rows = np.sort(rng.choice(stack.n_vox, stack.n_vox // 3, replace=False))
+    old = PhaseStack([stack.phase_matrix(p)[rows, :] for p in range(stack.n_phases)])
+    new = stack.row_restricted(rows)
+    assert new.n_vox == rows.size and new.n_spots == stack.n_spots and new.is_compact
+    np.testing.assert_array_equal(new.indptr, old.indptr)
+    np.testing.assert_array_equal(new.indices, old.indices)
+    np.testing.assert_array_equal(new.data, old.data)
+    assert new.data.dtype == np.float32 and new.indices.dtype == np.int32
+    with pytest.raises(ValueError, match="sorted, unique"):
+        stack.row_restricted(rows[::-1])

@@ -138,6 +138,36 @@ class PhaseStack:
                                    np.repeat(np.arange(self.n_phases), spots.size))
         return out
 
+    def row_restricted(self, rows: np.ndarray) -> PhaseStack:
+        """A compact stack of every (spot, phase) column on the rows ``rows`` only.
+
+        Parameters
+        ----------
+        rows : (r,) int, sorted, unique
+            Rows kept; row ``rows[i]`` becomes row i.
+
+        Returns
+        -------
+        PhaseStack with n_vox = r, the same spots and phases; its entries are this stack's, in
+        the same order, in one new float32 and one int32 buffer (no per-phase matrices and no
+        second concatenated copy: the robust rows of IPRO, built once per optimize run, cost
+        P114's optimize more than a gigabyte above the stack while they were).
+        """
+        rows = np.asarray(rows, dtype=np.int64)
+        if rows.ndim != 1 or (rows.size and (rows[0] < 0 or rows[-1] >= self.n_vox
+                                             or np.any(np.diff(rows) <= 0))):
+            raise ValueError("rows must be sorted, unique indices into the stack's rows")
+        rowmap = np.full(self.n_vox, -1, dtype=np.int32)
+        rowmap[rows] = np.arange(rows.size, dtype=np.int32)
+        cols = self._colmap if self._colmap is not None else np.arange(self.indptr.size - 1)
+        data, indices, indptr = _rows_of_columns(self.data, self.indices, self.indptr,
+                                                 np.ascontiguousarray(cols, dtype=np.int64), rowmap)
+        out = object.__new__(PhaseStack)
+        out.n_vox, out.n_spots, out.n_phases = int(rows.size), self.n_spots, self.n_phases
+        out.data, out.indices, out.indptr = data, indices, indptr
+        out._colmap = None
+        return out
+
     @property
     def is_compact(self) -> bool:
         """True when column ``s * n_spots + k`` of ``indptr`` is spot k in phase s (no map)."""
@@ -202,6 +232,34 @@ class PhaseStack:
         idx, ptr = _gather_ranges(self.indptr[cols], self.indptr[cols + 1])
         return sp.csc_array((self.data[idx].astype(np.float64), self.indices[idx], ptr),
                             shape=(self.n_vox, cols.size))
+
+
+@numba.njit(cache=True, nogil=True)
+def _rows_of_columns(data, indices, indptr, cols, rowmap):
+    """Columns ``cols`` (in that order) with only the entries whose row has ``rowmap >= 0``,
+    relabelled to ``rowmap``: CSC arrays ``(data, indices, indptr)`` in two passes (count, fill)."""
+    n = cols.size
+    indptr_out = np.empty(n + 1, dtype=np.int64)
+    indptr_out[0] = 0
+    for i in range(n):
+        c = cols[i]
+        k = 0
+        for p in range(indptr[c], indptr[c + 1]):
+            if rowmap[indices[p]] >= 0:
+                k += 1
+        indptr_out[i + 1] = indptr_out[i] + k
+    data_out = np.empty(indptr_out[n], dtype=np.float32)
+    indices_out = np.empty(indptr_out[n], dtype=np.int32)
+    for i in range(n):
+        c = cols[i]
+        q = indptr_out[i]
+        for p in range(indptr[c], indptr[c + 1]):
+            r = rowmap[indices[p]]
+            if r >= 0:
+                data_out[q] = data[p]
+                indices_out[q] = r
+                q += 1
+    return data_out, indices_out, indptr_out
 
 
 def _gather_ranges(starts: np.ndarray, stops: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -431,7 +431,7 @@ class RobustRows:
         rows = (np.unique(np.concatenate([t.rows for t in robust.terms]))
                 if len(robust) else np.zeros(0, dtype=np.int64))
         self.rows = rows
-        self.stack = PhaseStack([stack.phase_matrix(p)[rows, :] for p in range(stack.n_phases)])
+        self.stack = stack.row_restricted(rows)
         self.robust = robust.restrict(rows, np.zeros(stack.n_vox))
         self.n_vox = stack.n_vox
 
