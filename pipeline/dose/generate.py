@@ -120,29 +120,20 @@ def d2_gy(dose: np.ndarray, volume: np.ndarray) -> float:
     return float(dose[order][min(k, dose.size - 1)])
 
 
-def nominal_oar_d2(data, experiment=None, weights: np.ndarray | None = None) -> dict[str, float]:
-    """Heart and esophagus D2 (% of the prescription) of a plan in the nominal scenario.
+class NominalDose:
+    """Heart, esophagus and CTV D2 of a plan in the nominal scenario (generate's OAR check),
+    its dose summed one phase matrix at a time.
 
     ``weights`` default: the uniform start (every spot the same MU, scaled so the volume-
     weighted mean CTV dose of the reference phase equals the prescription). The nominal
     scenario (A = 1, n = 2, tau = mu_tau, docs/method.md §3.6) gives each spot its phase from
     its start time; the dose is the phase-mixed sum (docs/method.md §4.1).
-    """
-    acc = NominalDose(data.spots, data.rois, data.voxel_volume, data.mean_period_s,
-                      data.dose_influence[data.reference_phase], experiment, weights)
-    for p, m in enumerate(data.dose_influence):
-        acc.add(p, m)
-    return acc.d2_percent()
-
-
-class NominalDose:
-    """The nominal-scenario dose of a plan, summed one phase matrix at a time.
 
     ``generate`` computes the phases one after the other and writes each before the next
-    (P114: one 0.4 GB phase in memory instead of all ten, 4.1 GB); this sums the dose of the
-    OAR check (:func:`nominal_oar_d2`) as they come. The uniform start's weight needs the
-    reference phase's matrix first (``reference_matrix``), because the spots' delivery times,
-    hence their phases, depend on the weights.
+    (P114: one 0.4 GB phase in memory instead of all ten, 4.1 GB), adding each here as it
+    comes. The uniform start's weight needs the reference phase's matrix first
+    (``reference_matrix``), because the spots' delivery times, hence their phases, depend on
+    the weights.
     """
 
     def __init__(self, spots, rois: dict[str, np.ndarray], voxel_volume: np.ndarray,

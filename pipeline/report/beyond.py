@@ -116,8 +116,8 @@ def beyond_table(results_dir: str | Path, prescription_gy: float, phantoms: list
     IPAO's D98 IQR over IPRO's, ``advantage_survives`` = that p5 difference over the same
     difference under the ``study`` model (1 = all of IPAO's advantage survives the added
     uncertainty, 0 = none, < 0 = IPRO is better; NaN when the study model gave IPAO no p5
-    advantage), ``iqr_advantage_survives`` the same for the IQR advantage 1 - IQR ratio, the predictor's accuracy as in
-    ``layers_<run>.csv`` (``signal_correct``: fraction of each re-optimized layer's spots whose
+    advantage), ``iqr_advantage_survives`` the same for the IQR advantage 1 - IQR ratio, the
+    predictor's accuracy as in ``layers_<run>.csv`` (``signal_correct``: fraction of each re-optimized layer's spots whose
     predicted phase was right at the planned times; ``predicted_correct`` the same as
     delivered; ``phase_off_*``, ``wrong_half``; means over layers and scenarios) and the
     per-layer solve wall time (p50, p99).
@@ -128,7 +128,7 @@ def beyond_table(results_dir: str | Path, prescription_gy: float, phantoms: list
     rows = []
     for ph in phantoms:
         folder = results_dir / "beyond" / ph
-        study_adv = None
+        study_adv = study_iqr_rel = None
         for model in models:
             df = _model_rows(folder, model, by_name)
             stats = {}
@@ -156,7 +156,7 @@ def beyond_table(results_dir: str | Path, prescription_gy: float, phantoms: list
                 ipao_iqr_rel_ipro=iqr_rel,
                 # a share of an advantage only exists where the study had one (P111's p5: no)
                 advantage_survives=_share(adv, study_adv),
-                iqr_advantage_survives=_share(1.0 - iqr_rel, None if study_adv is None
+                iqr_advantage_survives=_share(1.0 - iqr_rel, None if study_iqr_rel is None
                                               else 1.0 - study_iqr_rel),
                 **{k: float(lay[k].mean()) for k in ACCURACY},
                 solve_ms_p50=float(np.percentile(tim["solve_ms"], 50)),
