@@ -47,6 +47,32 @@ def test_layer_csr_is_the_columns_on_their_rows(inst):
     assert np.array_equal(A, full[rows])
 
 
+@pytest.mark.parametrize("block", [1, 7, 300, 1 << 40])
+def test_layer_csr_blocked_fill_is_the_same_matrix(inst, block):
+    """The fill pass in row blocks (a cursor per column) gives the same CSR, entry for entry
+    and in the same order (columns ascending within a row), for blocks of one row, a few rows
+    or the whole layer."""
+    from ipao.dose.products import _layer_csr
+    data, stack, obj, phases, x = inst
+    sl = np.flatnonzero(data.spots.layer <= 2)  # several layers: columns with far-apart rows
+    cols = np.ascontiguousarray(stack.columns(sl, phases[sl]), dtype=np.int64)
+    full = stack.submatrix(sl, phases[sl]).tocsr()  # scipy's, independent of the kernel
+    full.sort_indices()
+    touched = np.flatnonzero(np.diff(full.indptr))
+    sub = full[touched]
+    ref = (touched, sub.indptr.astype(np.int64), sub.indices.astype(np.int32),
+           sub.data.astype(np.float32))
+    got = _layer_csr(stack.data, stack.indices, stack.indptr, cols,
+                     np.zeros(stack.n_vox, dtype=np.int32), block)
+    assert ref[2].size > 3000  # the small blocks do split the layer
+    for a, b in zip(ref, got, strict=True):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+    assert all(np.array_equal(a, b) for a, b in zip(layer_matrix(stack, sl, phases[sl]), got,
+                                                     strict=True))
+    rows, ptr, idx, _ = got
+    assert all(np.all(np.diff(idx[ptr[r]:ptr[r + 1]]) > 0) for r in range(rows.size))
+
+
 def test_local_objective_is_the_full_objective(inst):
     data, stack, obj, phases, x = inst
     sl = np.flatnonzero(data.spots.layer == 2)
@@ -98,6 +124,20 @@ def test_layer_in_constant_is_the_same_problem(inst):
     # what the caller takes out of its own dose is the layer's dose at x0 on its rows
     layer_dose = stack.dose(phases[sl], x[sl], spots=sl)
     assert np.allclose(b.layer_dose0, layer_dose[b.rows], rtol=1e-12, atol=1e-15)
+
+
+def test_start_dose_from_the_layer_dose_is_the_kernels(inst):
+    """With the layer in the constant, the dose at the start x0 is ``c + A x0`` from the
+    known ``A x0``: bit for bit the kernel's ``c + A x`` (any other x still runs the kernel)."""
+    data, stack, obj, phases, x = inst
+    sl = np.flatnonzero(data.spots.layer == 1)
+    with_layer = stack.dose(phases, x)
+    prob = LayerProblem(obj, with_layer, stack, sl, phases[sl], layer_in_constant=x[sl])
+    shortcut = prob.dose(x[sl].copy())
+    kernel = prob.matvec(x[sl], prob.c)
+    assert shortcut.tobytes() == kernel.tobytes()
+    other = x[sl] * 1.01
+    assert prob.dose(other).tobytes() == prob.matvec(other, prob.c).tobytes()
 
 
 def test_scenarios_together_are_bit_identical_to_one_at_a_time(inst):

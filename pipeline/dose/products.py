@@ -274,15 +274,23 @@ def _gather_ranges(starts: np.ndarray, stops: np.ndarray) -> tuple[np.ndarray, n
     return idx, ptr
 
 
+#: Nonzeros per row block of :func:`_layer_csr`'s fill pass: a block's output (8 bytes per
+#: nonzero) stays in L2. Without blocks the fill wrote every nonzero to a random place of the
+#: whole output and took 10 ns per nonzero on P114 (4/5 of the layer extraction); with blocks
+#: of this size about 2 ns (AMD EPYC, 512 KiB L2; profile in results/README.md).
+LAYER_FILL_BLOCK = 4096
+
+
 @numba.njit(cache=True, nogil=True)
-def _layer_csr(data, indices, indptr, cols, mark):
+def _layer_csr(data, indices, indptr, cols, mark, block=LAYER_FILL_BLOCK):
     """The selected columns restricted to the rows they touch, in two passes, as CSR.
 
     ``mark`` is an (n_vox,) int32 scratch array, all zero on entry; only the touched entries are
     written, so apart from zeroing it a layer costs O(its nonzeros), not O(n_vox). Pass 1 counts
-    the nonzeros of every touched row, pass 2 fills the CSR. Returns ``rows`` (touched rows,
-    sorted) and the CSR arrays ``(rptr, ridx, rdata)`` of the (n_rows, m) matrix, float32 as
-    stored; within a row the columns are in ascending order."""
+    the nonzeros of every touched row, pass 2 fills the CSR one block of rows at a time (about
+    ``block`` nonzeros; each column's rows are sorted, so a cursor per column finds the block's
+    part). Returns ``rows`` (touched rows, sorted) and the CSR arrays ``(rptr, ridx, rdata)`` of
+    the (n_rows, m) matrix, float32 as stored; within a row the columns are in ascending order."""
     m = cols.size
     nnz = 0
     for i in range(m):
@@ -307,13 +315,27 @@ def _layer_csr(data, indices, indptr, cols, mark):
     fill = rptr[:-1].copy()
     ridx = np.empty(nnz, dtype=np.int32)
     rdata = np.empty(nnz, dtype=np.float32)
+    cursor = np.empty(m, dtype=np.int64)
     for i in range(m):
-        c = cols[i]
-        for p in range(indptr[c], indptr[c + 1]):
-            r = mark[indices[p]]
-            ridx[fill[r]] = i
-            rdata[fill[r]] = data[p]
-            fill[r] += 1
+        cursor[i] = indptr[cols[i]]
+    r0 = 0
+    while r0 < n_rows:
+        r1 = r0 + 1
+        while r1 < n_rows and rptr[r1] - rptr[r0] < block:
+            r1 += 1
+        limit = rows[r1] if r1 < n_rows else rows[n_rows - 1] + 1  # first row past the block
+        for i in range(m):
+            p = cursor[i]
+            end = indptr[cols[i] + 1]
+            while p < end and indices[p] < limit:
+                r = mark[indices[p]]
+                q = fill[r]
+                ridx[q] = i
+                rdata[q] = data[p]
+                fill[r] = q + 1
+                p += 1
+            cursor[i] = p
+        r0 = r1
     return rows, rptr, ridx, rdata
 
 

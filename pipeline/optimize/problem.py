@@ -647,10 +647,12 @@ class LayerProblem:
         self.c = constant_dose[rows]
         # the layer's own dose at the given weights, on its rows (zero when not asked for)
         self.layer_dose0: np.ndarray | None = None
+        self._x0: np.ndarray | None = None
         if layer_in_constant is not None:
             # the caller's constant includes the layer at these weights: take it out here, on
             # the cached local columns, instead of another pass over the full matrices
-            self.layer_dose0 = self.matvec(np.asarray(layer_in_constant, dtype=np.float64))
+            self._x0 = np.array(layer_in_constant, dtype=np.float64)
+            self.layer_dose0 = self.matvec(self._x0)
             self.c = self.c - self.layer_dose0
         self.objset = objset
         self._constant_full = constant_dose
@@ -700,6 +702,10 @@ class LayerProblem:
 
     def dose(self, x: np.ndarray) -> np.ndarray:
         """Dose on the touched rows, (n_rows,)."""
+        if self._x0 is not None and np.array_equal(x, self._x0):
+            # the solver's start: c + A x0 with A x0 already known; the same float64 sums as
+            # the kernel's ``base + acc`` (acc is never -0.0), one pass over the layer saved
+            return self.c + self.layer_dose0
         return self.matvec(x, self.c)
 
     def value(self, x: np.ndarray) -> float:
