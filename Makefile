@@ -1,5 +1,6 @@
 # ipao: the study in two commands.
-#   make reproduce   the whole study (P101, P111, P114; 500 scenarios)  -> results/
+#   make reproduce   the whole study (P101, P111, P114; 500 scenarios; IPAO also with the
+#                    oracle and adaptive-period predictors)  -> results/
 #   make test        the test suite
 # Both create .venv and install ipao on first use.
 
@@ -58,7 +59,7 @@ ablations: $(STAMP)
 		--workers $(WORKERS) --data-ablations $(DATA_ABLATIONS) --ablation-scenarios $(ABLATION_SCENARIOS)
 
 reproduce-quick: $(STAMP)
-	$(BIN)/python -m ipao.reproduce --quick --workers $(WORKERS) --ablations oracle,adaptive-period
+	$(BIN)/python -m ipao.reproduce --quick --workers $(WORKERS)
 
 beyond: $(STAMP)
 	$(BIN)/python -m ipao.beyond --phantoms $(BEYOND_PHANTOMS) --scenarios $(BEYOND_SCENARIOS) \

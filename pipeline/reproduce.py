@@ -2,8 +2,8 @@
 
     python -m ipao.reproduce [--quick] [--phantoms P101 P111 P114] [--workers 2]
 
-Stages: generate -> optimize -> evaluate (study predictor, plus oracle and adaptive-period
-ablations of IPAO) -> report. Each stage runs as an ``ipao`` sub-process; a stage is skipped when a
+Stages: generate -> optimize -> evaluate (study predictor, and IPAO with the oracle and the
+adaptive-period predictors on the same 500 scenarios) -> report. Each stage runs as an ``ipao`` sub-process; a stage is skipped when a
 stamp file records the same fingerprint of its inputs (configuration files, input data files, the
 command line and the ipao source).
 """
@@ -53,6 +53,12 @@ DATA_ABLATIONS: dict[str, dict] = {
 }
 
 
+#: IPAO's predictor ablations, part of the study run itself: IPAO with a perfect and with an
+#: adaptive-period prediction on the study's own scenarios (all 500; 20 with ``--quick``), so
+#: that the predictor's share of IPAO's result is measured at the study's precision.
+STUDY_PREDICTOR_ABLATIONS = ("oracle", "adaptive-period")
+
+
 def _file_fingerprint(p: Path) -> str:
     if not p.exists():
         return f"{p}:missing"
@@ -76,10 +82,13 @@ def fingerprint(stage: Stage, source: str) -> str:
 def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, results: Path,
                 ablations: list[str] | None = None, ablation_scenarios: int = 200,
                 data_ablations: list[str] | None = None, study: bool = True) -> list[Stage]:
-    """The study's stages (generate, optimize, evaluate, report), and with ``ablations`` (names
-    in data/ablations.toml) the IPAO ablation runs on the first ``ablation_scenarios`` scenarios;
-    ``data_ablations`` (names in :data:`DATA_ABLATIONS`) add runs on changed spot data or plans.
-    ``study=False``: the ablations (and the report) only, on a study run that exists.
+    """The study's stages (generate, optimize, evaluate with the predictor ablations of
+    :data:`STUDY_PREDICTOR_ABLATIONS` on all the study's scenarios, report), and with
+    ``ablations`` (names in data/ablations.toml) the IPAO ablation runs on the first
+    ``ablation_scenarios`` scenarios; ``data_ablations`` (names in :data:`DATA_ABLATIONS`) add
+    runs on changed spot data or plans. ``study=False``: the ablations (and the report) only, on
+    a study run that exists. In a study run a predictor ablation named in ``ablations`` runs
+    once, on the study's scenarios.
     """
     exp = data_file("experiment.toml")
     stages: list[Stage] = []
@@ -102,7 +111,11 @@ def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, resu
                                  "--predictor", "study", "--workers", str(workers), "--out",
                                  str(results / ph), "--force", *scen],
                                 [h5, exp], [results / ph]))
-        stages.extend(_ablation_stages(ph, h5, exp, workers, results, ablations or [],
+            # the configured 500 scenarios (20 with --quick), as the study's own evaluate
+            stages.extend(_ablation_stages(ph, h5, exp, workers, results,
+                                           list(STUDY_PREDICTOR_ABLATIONS), 20 if quick else None))
+        extra = [n for n in ablations or [] if not (study and n in STUDY_PREDICTOR_ABLATIONS)]
+        stages.extend(_ablation_stages(ph, h5, exp, workers, results, extra,
                                        20 if quick else ablation_scenarios))
         stages.extend(_data_ablation_stages(ph, h5, exp, workers, data, results,
                                             data_ablations or [],
@@ -114,8 +127,9 @@ def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, resu
 
 
 def _ablation_stages(ph: str, h5: Path, exp: Path, workers: int, results: Path, names: list[str],
-                     n_scenarios: int) -> list[Stage]:
-    """Every named IPAO variant on phantom ``ph``; 'study' is the study run's own IPAO rows."""
+                     n_scenarios: int | None) -> list[Stage]:
+    """Every named IPAO variant on phantom ``ph``; 'study' is the study run's own IPAO rows.
+    ``n_scenarios``: the first N of the study's scenarios; None: all of them (as configured)."""
     from .core.config import load_ablations
     from .core.store import plan_file
 
@@ -132,7 +146,8 @@ def _ablation_stages(ph: str, h5: Path, exp: Path, workers: int, results: Path, 
         if name == "study":
             continue
         stages.append(Stage(f"ablation {ph} ({name})", "evaluate",
-                            ["evaluate", str(h5), "--ablation", name, "--scenarios", str(n_scenarios),
+                            ["evaluate", str(h5), "--ablation", name,
+                             *([] if n_scenarios is None else ["--scenarios", str(n_scenarios)]),
                              "--workers", str(workers), "--out", str(out), "--force"],
                             [h5, exp, abl], [out]))
     return stages
@@ -239,18 +254,28 @@ def speed_probe_gbs() -> float:
 
 
 def expected_seconds(results: Path, stages: list[Stage], probe_gbs: float) -> dict[str, float]:
-    """Expected wall time per stage: the last recorded run's stage times (``run_info.json``)
-    scaled by its speed probe against this machine's (unscaled when it recorded none)."""
-    try:
-        info = json.loads((results / "run_info.json").read_text())
-    except (OSError, ValueError):
-        return {}
-    scale = float(info.get("speed_probe_gbs", probe_gbs)) / probe_gbs
-    # a record may hold stages run by hand (no time, or another status): they give no estimate
-    past = {r["stage"]: float(r["seconds"]) for r in info.get("stages", [])
-            if isinstance(r, dict) and r.get("status") == "ran"
-            and isinstance(r.get("seconds"), int | float)}
-    return {st.name: past[st.name] * scale for st in stages if st.name in past}
+    """Expected wall time per stage: the stage's time in the last recorded run that ran it
+    (``run_info.json`` of the study, else ``ablations/run_info.json``), scaled by that run's
+    speed probe against this machine's (unscaled when it recorded none). A stage no record ran
+    has no entry."""
+    runs = []
+    for record in (results / "ablations" / "run_info.json", results / "run_info.json"):
+        try:
+            info = json.loads(record.read_text())
+        except (OSError, ValueError):
+            continue
+        if isinstance(info, dict):
+            runs.extend(info.get("runs", [info]))
+    past: dict[str, float] = {}
+    for info in runs:  # the ablation runs in order, then the study run: the study's times win
+        if not isinstance(info, dict):
+            continue
+        scale = float(info.get("speed_probe_gbs", probe_gbs)) / probe_gbs
+        # a record may hold stages run by hand (no time, or another status): no estimate
+        past.update({r["stage"]: float(r["seconds"]) * scale for r in info.get("stages", [])
+                     if isinstance(r, dict) and r.get("status") == "ran"
+                     and isinstance(r.get("seconds"), int | float)})
+    return {st.name: past[st.name] for st in stages if st.name in past}
 
 
 def _fmt_s(sec: float) -> str:
@@ -382,7 +407,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--ablations", default="",
                     help="comma-separated IPAO ablations of data/ablations.toml to run after the "
-                         "study ('all' for every one; default none)")
+                         "study ('all': every one that is not part of the study; the study runs "
+                         + " and ".join(STUDY_PREDICTOR_ABLATIONS) + " on all its scenarios)")
     ap.add_argument("--ablation-scenarios", type=int, default=200,
                     help="scenarios of each ablation run (the first N of the evaluation seed's; "
                          "the study itself always uses the configured 500)")
@@ -403,7 +429,9 @@ def main(argv: list[str] | None = None) -> int:
     stamps = results / ".stamps"
     from .core.config import load_ablations
     known = list(load_ablations())
-    names = known if args.ablations == "all" else [n for n in args.ablations.split(",") if n]
+    # 'all': every variant that is not already part of the study run
+    names = ([n for n in known if n not in STUDY_PREDICTOR_ABLATIONS] if args.ablations == "all"
+             else [n for n in args.ablations.split(",") if n])
     unknown = [n for n in names if n not in known]
     if unknown:
         print(f"error: unknown ablation(s) {', '.join(unknown)} (known: {', '.join(known)})",
@@ -435,9 +463,12 @@ def main(argv: list[str] | None = None) -> int:
     probe = speed_probe_gbs()
     expected = expected_seconds(results, stages, probe)
     if expected:
+        unknown = len(stages) - len(expected)
         print(f"== {len(stages)} stages; expected total about {_fmt_s(sum(expected.values()))} "
-              f"(the last recorded run's stage times scaled to this machine's measured speed, "
-              f"{probe:.1f} GB/s; stages that are up to date are skipped)", flush=True)
+              f"(the recorded stage times scaled to this machine's measured speed, "
+              f"{probe:.1f} GB/s; stages that are up to date are skipped"
+              + (f"; {unknown} stage(s) never recorded are not counted" if unknown else "")
+              + ")", flush=True)
     else:
         print(f"== {len(stages)} stages (no recorded run to estimate the time from)", flush=True)
     t_all = time.perf_counter()
@@ -458,21 +489,30 @@ def main(argv: list[str] | None = None) -> int:
             "stages": [{"stage": n, "status": st, "seconds": round(dt, 1)} for n, st, dt in timings],
             "total_seconds": round(total, 1), "peak_memory_mb_children": peak_memory_mb(children=True),
             "speed_probe_gbs": round(probe, 2)}
-    # an ablation run keeps its own record, so the study's record stays that of the study
-    record = (results / "ablations" / "run_info.json" if names or data_names
-              else results / "run_info.json")
-    record.parent.mkdir(parents=True, exist_ok=True)
-    if record.parent.name == "ablations":
-        # ablations are often run phantom by phantom: the record keeps every run, in order
+    # the study's record (run_info.json) is that of the last run that ran a stage of the study,
+    # its predictor ablations included; a run that ran further ablations is also appended to
+    # ablations/run_info.json (often run phantom by phantom: that record keeps every run)
+    study_names = {st.name for st in plan_stages(phantoms, args.quick, args.workers, Path("."),
+                                                 Path("."))} - {"report"}
+    ran = {name for name, status, _ in timings if status == "ran"} - {"report"}
+    records = []
+    if not args.ablations_only and ran & study_names:
+        records.append((results / "run_info.json", info))
+    extra = ran if args.ablations_only else ran - study_names
+    if extra:
+        record = results / "ablations" / "run_info.json"
         try:
             old = json.loads(record.read_text())
         except (OSError, ValueError):
             old = {}
         runs = old.get("runs", [old] if old.get("command") else []) if isinstance(old, dict) else []
-        info = {"runs": [*runs, info]}
-    with atomic_output(record) as fh:
-        fh.write(json.dumps(info, indent=1))
-    print(f"\ntables and figures: {results}/ (figures in {results}/figures/); run record {record}")
+        records.append((record, {"runs": [*runs, info]}))
+    for record, content in records:
+        record.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_output(record) as fh:
+            fh.write(json.dumps(content, indent=1))
+    where = ", ".join(str(r) for r, _ in records) or "unchanged (no stage ran)"
+    print(f"\ntables and figures: {results}/ (figures in {results}/figures/); run record {where}")
     return 0
 
 

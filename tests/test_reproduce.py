@@ -18,8 +18,15 @@ def test_reproduce_quick(tmp_path):
               "figures/breathing_tiny.png", "figures/prediction_tiny.png", "tiny/phantom.png",
               "tiny/scenarios_study.csv", "ablations/tiny/scenarios_oracle.csv",
               "ablations/tiny/scenarios_adaptive-period.csv", "ablations.csv",
-              "figures/ablations.png", "ablations/run_info.json"):
+              "figures/ablations.png", "run_info.json"):
         assert (res / f).exists(), f
+    # the predictor ablations are part of the study run: named again they run once, and the
+    # run is the study's record, not an ablation record
+    assert r.stdout.count("ablation tiny (oracle):") == 1
+    assert not (res / "ablations" / "run_info.json").exists()
+    import json
+    stages = [s["stage"] for s in json.loads((res / "run_info.json").read_text())["stages"]]
+    assert "ablation tiny (adaptive-period)" in stages
     summary = pd.read_csv(res / "summary.csv")
     assert set(summary.method) == {"4dro", "ipo", "ipro", "ipao"}
     abl = pd.read_csv(res / "ablations.csv")
@@ -30,6 +37,9 @@ def test_reproduce_quick(tmp_path):
     assert r2.returncode == 0, r2.stderr[-2000:]
     assert r2.stdout.count("up to date, skipped") == 6
     assert (res / "metrics.csv").read_bytes() == before
+    # nothing ran: the record of the run that did is kept
+    assert "run record unchanged" in r2.stdout
+    assert json.loads((res / "run_info.json").read_text())["stages"][0]["status"] == "ran"
 
 
 def test_reproduce_killed_mid_stage_resumes_to_the_same_files(tmp_path):
@@ -131,12 +141,13 @@ def test_data_ablations_run_ipro_and_ipao_on_their_own_spot_data(tmp_path):
     assert bad.returncode == 2 and "unknown data ablation" in bad.stderr
     # --ablations-only: the IPAO variants on the existing study, whose stages are not planned
     only = [sys.executable, "-m", "ipao.reproduce", "--quick", "--workers", "1", "--data",
-            str(data), "--results", str(res), "--ablations-only", "--ablations", "oracle"]
+            str(data), "--results", str(res), "--ablations-only", "--ablations", "trust-region"]
     r = subprocess.run(only, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "generate tiny:" not in r.stdout and "evaluate tiny (study)" not in r.stdout
-    assert (res / "ablations" / "tiny" / "scenarios_oracle.csv").exists()
-    assert "oracle" in set(pd.read_csv(res / "ablations.csv").variant)
+    assert (res / "ablations" / "tiny" / "scenarios_trust-region.csv").exists()
+    # the study run's own predictor ablations are in the table too
+    assert {"oracle", "adaptive-period", "trust-region"} <= set(pd.read_csv(res / "ablations.csv").variant)
     import json
     runs = json.loads((res / "ablations" / "run_info.json").read_text())["runs"]
     assert len(runs) == 2 and "--ablations-only" in runs[1]["command"]  # both runs recorded
@@ -159,3 +170,41 @@ def test_expected_time_ignores_stages_recorded_without_a_time(tmp_path):
         {"stage": "c", "status": "ran with one worker by hand", "seconds": 5.0}]}))
     got = expected_seconds(tmp_path, [Stage(n, "x", []) for n in "abc"], 10.0)
     assert got == {"a": 100.0}
+
+
+def test_expected_time_takes_each_stage_from_the_last_run_that_ran_it(tmp_path):
+    """Ablation stages are estimated from the ablation record (its later runs first), study
+    stages from the study's record; each run's times are scaled by its own speed probe."""
+    import json
+
+    from ipao.reproduce import Stage, expected_seconds
+    (tmp_path / "ablations").mkdir()
+    (tmp_path / "run_info.json").write_text(json.dumps({"speed_probe_gbs": 10.0, "stages": [
+        {"stage": "evaluate P1 (study)", "status": "ran", "seconds": 300.0},
+        {"stage": "ablation P1 (oracle)", "status": "ran", "seconds": 90.0}]}))
+    (tmp_path / "ablations" / "run_info.json").write_text(json.dumps({"runs": [
+        {"speed_probe_gbs": 5.0, "stages": [
+            {"stage": "ablation P1 (oracle)", "status": "ran", "seconds": 40.0},
+            {"stage": "ablation P1 (trust-region)", "status": "ran", "seconds": 60.0}]},
+        {"speed_probe_gbs": 20.0, "stages": [
+            {"stage": "ablation P1 (trust-region)", "status": "ran", "seconds": 30.0}]}]}))
+    names = ["evaluate P1 (study)", "ablation P1 (oracle)", "ablation P1 (trust-region)", "new"]
+    got = expected_seconds(tmp_path, [Stage(n, "x", []) for n in names], 10.0)
+    assert got == {"evaluate P1 (study)": 300.0, "ablation P1 (oracle)": 90.0,
+                   "ablation P1 (trust-region)": 60.0}
+
+
+def test_study_plan_has_the_predictor_ablations_on_all_scenarios():
+    from pathlib import Path
+
+    from ipao.reproduce import STUDY_PREDICTOR_ABLATIONS, plan_stages
+    st = plan_stages(["P101"], False, 2, Path("d"), Path("r"), ["oracle", "trust-region"], 200)
+    by = {s.name: s.argv for s in st}
+    for name in STUDY_PREDICTOR_ABLATIONS:
+        argv = by[f"ablation P101 ({name})"]
+        assert "--scenarios" not in argv  # the configured 500, as the study's own evaluate
+    assert by["ablation P101 (trust-region)"][by["ablation P101 (trust-region)"].index("--scenarios") + 1] == "200"
+    assert [s.name for s in st].count("ablation P101 (oracle)") == 1
+    only = plan_stages(["P101"], False, 2, Path("d"), Path("r"), ["oracle"], 200, study=False)
+    assert [s.name for s in only] == ["ablation P101 (oracle)", "report"]
+    assert "200" in only[0].argv
