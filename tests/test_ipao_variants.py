@@ -155,6 +155,40 @@ def test_ablation_table_compares_with_ipro_on_the_same_scenarios(tmp_path):
         50 * (np.percentile([1.95, 1.9, 1.85, 1.8], 5) - np.percentile([1.9, 1.8, 1.7, 1.6], 5)))
 
 
+def test_ablation_table_gives_the_study_row_for_every_scenario_count(tmp_path):
+    """Predictor ablations on all scenarios, others on the first few: the study's IPAO is a row
+    for each count ('study' on the most, 'study (n)' on the first n), each against IPRO and
+    restricted to its own scenarios."""
+    import pandas as pd
+
+    from ipao.evaluate.metrics import metric_columns
+    from ipao.report.ablations import ablation_table
+
+    def frame(method, d98, scenarios):
+        cols = {c: 1.0 for c in metric_columns()}
+        return pd.DataFrame([{"phantom": "X", "scenario": s, "method": method, "predictor": "",
+                              **cols, "ctv_d98": v, "ctv_d2": 2.2}
+                             for s, v in zip(scenarios, d98, strict=True)])
+
+    (tmp_path / "X").mkdir()
+    (tmp_path / "ablations" / "X").mkdir(parents=True)
+    study_d98 = [1.9, 1.7, 1.95, 1.6, 1.85, 1.8, 1.75, 1.65]
+    ipro_d98 = [1.8, 1.6, 1.7, 1.75, 1.5, 1.65, 1.9, 1.55]
+    pd.concat([frame("ipro", ipro_d98, range(8)), frame("ipao", study_d98, range(8))]).to_csv(
+        tmp_path / "X" / "scenarios_study.csv", index=False)
+    frame("ipao", [1.9] * 8, range(8)).to_csv(tmp_path / "ablations" / "X" / "scenarios_oracle.csv",
+                                              index=False)
+    frame("ipao", [1.7] * 3, range(3)).to_csv(
+        tmp_path / "ablations" / "X" / "scenarios_trust-region.csv", index=False)
+    t = ablation_table(tmp_path, 2.0).set_index("variant")
+    assert list(t.index) == ["study", "study (3)", "oracle", "trust-region"]
+    assert list(t["scenarios"]) == [8, 3, 8, 3]
+    assert t.loc["study", "d98_p5"] == pytest.approx(50 * np.percentile(study_d98, 5))
+    assert t.loc["study (3)", "d98_p5"] == pytest.approx(50 * np.percentile(study_d98[:3], 5))
+    assert t.loc["study (3)", "d98_p5_minus_ipro"] == pytest.approx(
+        50 * (np.percentile(study_d98[:3], 5) - np.percentile(ipro_d98[:3], 5)))
+
+
 def test_first_layer_reoptimized_replans_layer_zero_and_the_study_does_not():
     data, stack, objset, w, cover = _setup()
     scen = nominal_scenario(data.mean_period_s, cover, CFG.breathing)

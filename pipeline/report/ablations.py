@@ -78,17 +78,26 @@ def ablation_table(results_dir: str | Path, prescription_gy: float) -> pd.DataFr
             main = results_dir / phantom_dir.name / f"scenarios_{name}.csv"
             if name not in own and main.exists():
                 borrowed[name] = main
-        n_abl = None  # scenarios 0 .. n_abl-1 of the ablation runs
+        # the ablation runs use scenarios 0 .. n-1, for one n or several (the predictor
+        # ablations run on all of the study's, the others on the first 200): a borrowed row is
+        # given for every such n, named "<name> (<n>)" below the largest
+        counts = set()
         for f in own.values():
             d = _read(f)
-            n_abl = max(n_abl or 0, int(d.loc[d["method"] == "ipao", "scenario"].max()) + 1)
-        files = {**borrowed, **own}
-        for name in _variant_order(files):
-            f = files[name]
+            counts.add(int(d.loc[d["method"] == "ipao", "scenario"].max()) + 1)
+        counts = sorted(counts, reverse=True) or [None]
+        entries = []  # (row name, variant, file, scenario limit)
+        for name in _variant_order({**borrowed, **own}):
+            if name in own:
+                entries.append((name, name, own[name], None))
+            else:
+                entries.extend((name if k == 0 else f"{name} ({n})", name, borrowed[name], n)
+                               for k, n in enumerate(counts))
+        for name, variant, f, limit in entries:
             df = _read(f)
             df = df[df["method"] == "ipao"]
-            if name in borrowed and n_abl is not None:
-                df = df[df["scenario"] < n_abl]
+            if limit is not None:
+                df = df[df["scenario"] < limit]
             nom = df[df["scenario"] < 0]
             smp = df[df["scenario"] >= 0]
             if smp.empty:
@@ -105,7 +114,7 @@ def ablation_table(results_dir: str | Path, prescription_gy: float) -> pd.DataFr
                 row.update(d98_iqr_rel_ipro=row["d98_iqr"] / _iqr(r98),
                            d98_p5_minus_ipro=row["d98_p5"] - float(np.percentile(r98, 5)),
                            d2_mean_minus_ipro=row["d2_mean"] - float(r2.mean()))
-            lay_file = f.with_name(f"layers_{name}.csv")
+            lay_file = f.with_name(f"layers_{variant}.csv")
             n_rows = smp["scenario"].to_numpy()
             if lay_file.exists():
                 lay = _read(lay_file)
@@ -114,7 +123,7 @@ def ablation_table(results_dir: str | Path, prescription_gy: float) -> pd.DataFr
                           "wrong_half", "weight_change"):
                     if k in lay:
                         row[k] = float(lay[k].mean())
-            tim_file = f.with_name(f"timings_{name}.csv")
+            tim_file = f.with_name(f"timings_{variant}.csv")
             if tim_file.exists():
                 tim = _read(tim_file)
                 t = tim.loc[tim["scenario"].isin(n_rows), "solve_ms"].to_numpy()
