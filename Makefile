@@ -15,6 +15,8 @@ export MPLBACKEND := Agg
 
 PHANTOMS ?= P101 P111 P114
 WORKERS  ?= 2
+# IPAO's predictor ablations, run by make reproduce on all 500 scenarios (empty: none)
+PREDICTOR_ABLATIONS ?= oracle,adaptive-period
 
 ABLATIONS ?= all
 ABLATION_PHANTOMS ?= P101 P111 P114
@@ -50,10 +52,12 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 reproduce: $(STAMP)
-	$(BIN)/python -m ipao.reproduce --phantoms $(PHANTOMS) --workers $(WORKERS)
+	$(BIN)/python -m ipao.reproduce --phantoms $(PHANTOMS) --workers $(WORKERS) \
+		--predictor-ablations "$(PREDICTOR_ABLATIONS)"
 
 ablations: $(STAMP)
 	$(BIN)/python -m ipao.reproduce --phantoms $(ABLATION_PHANTOMS) --workers $(WORKERS) \
+		--predictor-ablations "$(PREDICTOR_ABLATIONS)" \
 		--ablations $(ABLATIONS) --ablation-scenarios $(ABLATION_SCENARIOS)
 	$(BIN)/python -m ipao.reproduce --ablations-only --phantoms $(DATA_ABLATION_PHANTOMS) \
 		--workers $(WORKERS) --data-ablations $(DATA_ABLATIONS) --ablation-scenarios $(ABLATION_SCENARIOS)

@@ -81,9 +81,10 @@ def fingerprint(stage: Stage, source: str) -> str:
 
 def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, results: Path,
                 ablations: list[str] | None = None, ablation_scenarios: int = 200,
-                data_ablations: list[str] | None = None, study: bool = True) -> list[Stage]:
-    """The study's stages (generate, optimize, evaluate with the predictor ablations of
-    :data:`STUDY_PREDICTOR_ABLATIONS` on all the study's scenarios, report), and with
+                data_ablations: list[str] | None = None, study: bool = True,
+                predictor_ablations: tuple[str, ...] = STUDY_PREDICTOR_ABLATIONS) -> list[Stage]:
+    """The study's stages (generate, optimize, evaluate with the ``predictor_ablations``,
+    default :data:`STUDY_PREDICTOR_ABLATIONS`, on all the study's scenarios, report), and with
     ``ablations`` (names in data/ablations.toml) the IPAO ablation runs on the first
     ``ablation_scenarios`` scenarios; ``data_ablations`` (names in :data:`DATA_ABLATIONS`) add
     runs on changed spot data or plans. ``study=False``: the ablations (and the report) only, on
@@ -113,8 +114,8 @@ def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, resu
                                 [h5, exp], [results / ph]))
             # the configured 500 scenarios (20 with --quick), as the study's own evaluate
             stages.extend(_ablation_stages(ph, h5, exp, workers, results,
-                                           list(STUDY_PREDICTOR_ABLATIONS), 20 if quick else None))
-        extra = [n for n in ablations or [] if not (study and n in STUDY_PREDICTOR_ABLATIONS)]
+                                           list(predictor_ablations), 20 if quick else None))
+        extra = [n for n in ablations or [] if not (study and n in predictor_ablations)]
         stages.extend(_ablation_stages(ph, h5, exp, workers, results, extra,
                                        20 if quick else ablation_scenarios))
         stages.extend(_data_ablation_stages(ph, h5, exp, workers, data, results,
@@ -409,6 +410,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="comma-separated IPAO ablations of data/ablations.toml to run after the "
                          "study ('all': every one that is not part of the study; the study runs "
                          + " and ".join(STUDY_PREDICTOR_ABLATIONS) + " on all its scenarios)")
+    ap.add_argument("--predictor-ablations", default=",".join(STUDY_PREDICTOR_ABLATIONS),
+                    help="IPAO predictor ablations run as part of the study, on all its scenarios "
+                         "(default: %(default)s; '' for none: together they take about twice as "
+                         "long as the study's own evaluate stages)")
     ap.add_argument("--ablation-scenarios", type=int, default=200,
                     help="scenarios of each ablation run (the first N of the evaluation seed's; "
                          "the study itself always uses the configured 500)")
@@ -432,7 +437,8 @@ def main(argv: list[str] | None = None) -> int:
     # 'all': every variant that is not already part of the study run
     names = ([n for n in known if n not in STUDY_PREDICTOR_ABLATIONS] if args.ablations == "all"
              else [n for n in args.ablations.split(",") if n])
-    unknown = [n for n in names if n not in known]
+    predictors = tuple(n for n in args.predictor_ablations.split(",") if n)
+    unknown = [n for n in (*names, *predictors) if n not in known]
     if unknown:
         print(f"error: unknown ablation(s) {', '.join(unknown)} (known: {', '.join(known)})",
               file=sys.stderr)
@@ -446,7 +452,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stages = plan_stages(phantoms, args.quick, args.workers,
                          (args.data or output_data_dir()).resolve(), results.resolve(), names,
-                         args.ablation_scenarios, data_names, study=not args.ablations_only)
+                         args.ablation_scenarios, data_names, study=not args.ablations_only,
+                         predictor_ablations=predictors)
     if args.ablations_only:
         data_dir = (args.data or output_data_dir()).resolve()
         missing = [data_dir / f"{ph}.h5" for ph in phantoms
@@ -493,7 +500,8 @@ def main(argv: list[str] | None = None) -> int:
     # its predictor ablations included; a run that ran further ablations is also appended to
     # ablations/run_info.json (often run phantom by phantom: that record keeps every run)
     study_names = {st.name for st in plan_stages(phantoms, args.quick, args.workers, Path("."),
-                                                 Path("."))} - {"report"}
+                                                 Path("."), predictor_ablations=predictors)} \
+        - {"report"}
     ran = {name for name, status, _ in timings if status == "ran"} - {"report"}
     records = []
     if not args.ablations_only and ran & study_names:

@@ -205,6 +205,8 @@ def test_study_plan_has_the_predictor_ablations_on_all_scenarios():
         assert "--scenarios" not in argv  # the configured 500, as the study's own evaluate
     assert by["ablation P101 (trust-region)"][by["ablation P101 (trust-region)"].index("--scenarios") + 1] == "200"
     assert [s.name for s in st].count("ablation P101 (oracle)") == 1
+    none = plan_stages(["P101"], False, 2, Path("d"), Path("r"), predictor_ablations=())
+    assert not [s for s in none if s.name.startswith("ablation")]
     only = plan_stages(["P101"], False, 2, Path("d"), Path("r"), ["oracle"], 200, study=False)
     assert [s.name for s in only] == ["ablation P101 (oracle)", "report"]
     assert "200" in only[0].argv
