@@ -4,14 +4,23 @@ import subprocess
 import sys
 
 import pandas as pd
+import pytest
 
 
-def test_reproduce_quick(tmp_path):
-    data, res = tmp_path / "data", tmp_path / "results"
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    """One `make reproduce-quick` (two workers), shared by the tests below: (results, the
+    command, its completed process)."""
+    root = tmp_path_factory.mktemp("quick")
+    data, res = root / "data", root / "results"
     data.mkdir()
     cmd = [sys.executable, "-m", "ipao.reproduce", "--quick", "--workers", "2",
            "--data", str(data), "--results", str(res), "--ablations", "oracle,adaptive-period"]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    return res, cmd, subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+
+
+def test_reproduce_quick(quick_run):
+    res, cmd, r = quick_run
     assert r.returncode == 0, r.stderr[-2000:]
     for f in ("metrics.csv", "summary.csv", "delivery_time.csv", "ipao_layers.csv",
               "figures/dvh_bands.png", "figures/ctv_boxplots.png", "figures/oar_boxplots.png",
@@ -42,22 +51,24 @@ def test_reproduce_quick(tmp_path):
     assert json.loads((res / "run_info.json").read_text())["stages"][0]["status"] == "ran"
 
 
-def test_reproduce_killed_mid_stage_resumes_to_the_same_files(tmp_path):
-    """SIGKILL during the evaluate stage, then the same command: same tables as an
-    uninterrupted run (stage-level resume; evaluate resumes its checkpointed chunks)."""
+def test_reproduce_killed_mid_stage_resumes_to_the_same_files(tmp_path, quick_run):
+    """SIGKILL during the evaluate stage, then the same command: the same tables as the
+    uninterrupted run of ``quick_run`` (stage-level resume; evaluate resumes its checkpointed
+    chunks; one worker here, two there; without the predictor ablations, which the compared
+    tables do not depend on)."""
     import os
     import signal
     import time
 
     def cmd(root):
         return [sys.executable, "-m", "ipao.reproduce", "--quick", "--workers", "1",
-                "--data", str(root / "data"), "--results", str(root / "results")]
+                "--data", str(root / "data"), "--results", str(root / "results"),
+                "--predictor-ablations", ""]
 
-    a, b = tmp_path / "a", tmp_path / "b"
-    for root in (a, b):
-        (root / "data").mkdir(parents=True)
-    r = subprocess.run(cmd(a), capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0, r.stderr[-2000:]
+    a_results, _, ra = quick_run
+    assert ra.returncode == 0, ra.stderr[-2000:]
+    b = tmp_path / "b"
+    (b / "data").mkdir(parents=True)
     proc = subprocess.Popen(cmd(b), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     parts = b / "results" / "tiny" / "parts-study"
@@ -71,7 +82,7 @@ def test_reproduce_killed_mid_stage_resumes_to_the_same_files(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert "generate tiny: up to date, skipped" in r.stdout
     for f in ("metrics.csv", "summary.csv", "tiny/scenarios_study.csv", "tiny/layers_study.csv"):
-        assert (a / "results" / f).read_bytes() == (b / "results" / f).read_bytes(), f
+        assert (a_results / f).read_bytes() == (b / "results" / f).read_bytes(), f
 
 
 def test_progress_relay_prints_lines_not_carriage_returns(capsys):
@@ -123,7 +134,7 @@ def test_data_ablations_run_ipro_and_ipao_on_their_own_spot_data(tmp_path):
     data.mkdir()
     cmd = [sys.executable, "-m", "ipao.reproduce", "--quick", "--workers", "1",
            "--data", str(data), "--results", str(res),
-           "--data-ablations", "filtering-off,motion-1.5"]
+           "--predictor-ablations", "", "--data-ablations", "filtering-off,motion-1.5"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     assert os.path.samefile(data / "tiny.h5", data / "tiny-filtering-off.h5")
@@ -146,8 +157,8 @@ def test_data_ablations_run_ipro_and_ipao_on_their_own_spot_data(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert "generate tiny:" not in r.stdout and "evaluate tiny (study)" not in r.stdout
     assert (res / "ablations" / "tiny" / "scenarios_trust-region.csv").exists()
-    # the study run's own predictor ablations are in the table too
-    assert {"oracle", "adaptive-period", "trust-region"} <= set(pd.read_csv(res / "ablations.csv").variant)
+    assert "trust-region" in set(pd.read_csv(res / "ablations.csv").variant)
+    assert not (res / "ablations" / "tiny" / "scenarios_oracle.csv").exists()  # none asked for
     import json
     runs = json.loads((res / "ablations" / "run_info.json").read_text())["runs"]
     assert len(runs) == 2 and "--ablations-only" in runs[1]["command"]  # both runs recorded
