@@ -3,9 +3,9 @@
     python -m ipao.reproduce [--quick] [--phantoms P101 P111 P114] [--workers 2]
 
 Stages: generate -> optimize -> evaluate (study predictor, and IPAO with the oracle and the
-adaptive-period predictors on the same 500 scenarios) -> report. Each stage runs as an ``ipao`` sub-process; a stage is skipped when a
-stamp file records the same fingerprint of its inputs (configuration files, input data files, the
-command line and the ipao source).
+adaptive-period predictors on the same 500 scenarios) -> report. Each stage runs as an ``ipao``
+sub-process; a stage is skipped when a stamp file records the same fingerprint of its inputs
+(configuration files, input data files, the command line and the ipao source).
 """
 
 from __future__ import annotations

@@ -127,25 +127,28 @@ def test_every_shipped_ablation_is_valid_and_bad_ones_are_one_line_errors(tmp_pa
         IpaoSettings(rest_dose="occupancy")
 
 
-def test_ablation_table_compares_with_ipro_on_the_same_scenarios(tmp_path):
+def _scenario_rows(method, d98, scenarios):
+    """Rows of a scenarios_*.csv for phantom X: the given CTV D98 (Gy), every other metric 1."""
     import pandas as pd
 
     from ipao.evaluate.metrics import metric_columns
-    from ipao.report.ablations import ablation_table
+    cols = {c: 1.0 for c in metric_columns()}
+    return pd.DataFrame([{"phantom": "X", "scenario": s, "method": method, "predictor": "", **cols,
+                          "ctv_d98": v, "ctv_d2": 2.2} for s, v in zip(scenarios, d98, strict=True)])
 
-    def frame(method, d98, scenarios):
-        cols = {c: 1.0 for c in metric_columns()}
-        rows = [{"phantom": "X", "scenario": s, "method": method, "predictor": "", **cols,
-                 "ctv_d98": v, "ctv_d2": 2.2} for s, v in zip(scenarios, d98, strict=True)]
-        return pd.DataFrame(rows)
+
+def test_ablation_table_compares_with_ipro_on_the_same_scenarios(tmp_path):
+    import pandas as pd
+
+    from ipao.report.ablations import ablation_table
 
     (tmp_path / "X").mkdir()
     (tmp_path / "ablations" / "X").mkdir(parents=True)
     # IPRO over 8 scenarios; only the first 4 are in the ablation run
-    ipro = frame("ipro", [1.9, 1.8, 1.7, 1.6, 1.0, 1.0, 1.0, 1.0], range(8))
+    ipro = _scenario_rows("ipro", [1.9, 1.8, 1.7, 1.6, 1.0, 1.0, 1.0, 1.0], range(8))
     ipro.to_csv(tmp_path / "X" / "scenarios_study.csv", index=False)
-    ipao = frame("ipao", [1.95, 1.9, 1.85, 1.8], range(4))
-    ipao = pd.concat([frame("ipao", [1.99], [-1]), ipao])
+    ipao = _scenario_rows("ipao", [1.95, 1.9, 1.85, 1.8], range(4))
+    ipao = pd.concat([_scenario_rows("ipao", [1.99], [-1]), ipao])
     ipao.to_csv(tmp_path / "ablations" / "X" / "scenarios_study.csv", index=False)
     t = ablation_table(tmp_path, 2.0).iloc[0]
     q = lambda v: np.percentile(v, 75) - np.percentile(v, 25)  # noqa: E731
@@ -161,24 +164,18 @@ def test_ablation_table_gives_the_study_row_for_every_scenario_count(tmp_path):
     restricted to its own scenarios."""
     import pandas as pd
 
-    from ipao.evaluate.metrics import metric_columns
     from ipao.report.ablations import ablation_table
-
-    def frame(method, d98, scenarios):
-        cols = {c: 1.0 for c in metric_columns()}
-        return pd.DataFrame([{"phantom": "X", "scenario": s, "method": method, "predictor": "",
-                              **cols, "ctv_d98": v, "ctv_d2": 2.2}
-                             for s, v in zip(scenarios, d98, strict=True)])
 
     (tmp_path / "X").mkdir()
     (tmp_path / "ablations" / "X").mkdir(parents=True)
     study_d98 = [1.9, 1.7, 1.95, 1.6, 1.85, 1.8, 1.75, 1.65]
     ipro_d98 = [1.8, 1.6, 1.7, 1.75, 1.5, 1.65, 1.9, 1.55]
-    pd.concat([frame("ipro", ipro_d98, range(8)), frame("ipao", study_d98, range(8))]).to_csv(
-        tmp_path / "X" / "scenarios_study.csv", index=False)
-    frame("ipao", [1.9] * 8, range(8)).to_csv(tmp_path / "ablations" / "X" / "scenarios_oracle.csv",
-                                              index=False)
-    frame("ipao", [1.7] * 3, range(3)).to_csv(
+    study = pd.concat([_scenario_rows("ipro", ipro_d98, range(8)),
+                       _scenario_rows("ipao", study_d98, range(8))])
+    study.to_csv(tmp_path / "X" / "scenarios_study.csv", index=False)
+    _scenario_rows("ipao", [1.9] * 8, range(8)).to_csv(
+        tmp_path / "ablations" / "X" / "scenarios_oracle.csv", index=False)
+    _scenario_rows("ipao", [1.7] * 3, range(3)).to_csv(
         tmp_path / "ablations" / "X" / "scenarios_trust-region.csv", index=False)
     t = ablation_table(tmp_path, 2.0).set_index("variant")
     assert list(t.index) == ["study", "study (3)", "oracle", "trust-region"]

@@ -276,8 +276,9 @@ def _gather_ranges(starts: np.ndarray, stops: np.ndarray) -> tuple[np.ndarray, n
 
 #: Nonzeros per row block of :func:`_layer_csr`'s fill pass: a block's output (8 bytes per
 #: nonzero) stays in L2. Without blocks the fill wrote every nonzero to a random place of the
-#: whole output and took 10 ns per nonzero on P114 (4/5 of the layer extraction); with blocks
-#: of this size about 2 ns (AMD EPYC, 512 KiB L2; profile in results/README.md).
+#: whole output, about 10 ns per nonzero on P114 against 1.6 ns for the counting pass; with
+#: blocks of this size a 168-spot P114 layer's extraction takes 7.0 instead of 8.3 ms (AMD EPYC,
+#: 512 KiB L2; sizes 1024-65536 were not better; results/profile.md section 8).
 LAYER_FILL_BLOCK = 4096
 
 

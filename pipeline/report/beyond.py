@@ -117,8 +117,9 @@ def beyond_table(results_dir: str | Path, prescription_gy: float, phantoms: list
     difference under the ``study`` model (1 = all of IPAO's advantage survives the added
     uncertainty, 0 = none, < 0 = IPRO is better; NaN when the study model gave IPAO no p5
     advantage), ``iqr_advantage_survives`` the same for the IQR advantage 1 - IQR ratio, the
-    predictor's accuracy as in ``layers_<run>.csv`` (``signal_correct``: fraction of each re-optimized layer's spots whose
-    predicted phase was right at the planned times; ``predicted_correct`` the same as
+    predictor's accuracy as in ``layers_<run>.csv`` (``signal_correct``: fraction of each
+    re-optimized layer's spots whose predicted phase was right at the planned times;
+    ``predicted_correct`` the same as
     delivered; ``phase_off_*``, ``wrong_half``; means over layers and scenarios) and the
     per-layer solve wall time (p50, p99).
     """
