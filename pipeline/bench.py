@@ -89,7 +89,7 @@ def bounded_problem(objset, constant, stack, spots, phases, x0, lower) -> dict:
     """A layer problem on its own rows as plain arrays (picklable, small): the layer's columns
     ``A`` on the rows they touch, the constant dose there and the objective's terms restricted
     to those rows with the rest as constant offsets."""
-    from .optimize.problem import LayerProblem
+    from .optimize.layer_problem import LayerProblem
     prob = LayerProblem(objset, constant, stack, spots, phases)
     loc = prob.local_objset
     A = prob.A

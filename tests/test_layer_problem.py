@@ -8,8 +8,9 @@ from ipao.core.config import load_experiment_config
 from ipao.core.errors import IpaoError
 from ipao.dose.products import PhaseStack
 from ipao.optimize.layer import solve_layer
+from ipao.optimize.layer_problem import LayerProblem
 from ipao.optimize.objectives import ObjectiveSet
-from ipao.optimize.problem import FixedPhaseProblem, LayerProblem
+from ipao.optimize.problem import FixedPhaseProblem
 from ipao.optimize.solvers import _pdas, _primal_active_set, box_qp
 from synthetic import make_spot_data
 
@@ -148,7 +149,7 @@ def test_robust_and_trust_region_layer_match_clarabel(small, spread, kappa):
     rho = 0.0
     if kappa > 0:
         # the same unitless kappa: hbar is the mean Hessian diagonal of the expected objective
-        from ipao.optimize.problem import LayerProblemSum
+        from ipao.optimize.layer_problem import LayerProblemSum
         parts = [(w, LayerProblem(obj, const, stack, sl, p)) for w, p in assign]
         rho = kappa * float(np.mean(np.diag(LayerProblemSum(parts).hessian(np.maximum(x0, LOWER)))))
     x_ref, f_ref = solve_layer_sum_exact(obj, const, stack, sl, assign, LOWER, x0, rho)

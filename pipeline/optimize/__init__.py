@@ -9,8 +9,12 @@ Modules (import them directly; this package imports nothing on its own):
 * :mod:`ipao.optimize.time_structure` — the time-structure loop of IPO and IPRO;
 * :mod:`ipao.optimize.ipao` — the IPAO controller (per-layer re-optimization during delivery);
 
-* :mod:`ipao.optimize.problem` — the chain rule through the dose-influence matrices
-  (:class:`FixedPhaseProblem`, :class:`ScenarioSet`, :class:`LayerProblem`, aggregators);
+* :mod:`ipao.optimize.local_objective` — an objective restricted to a problem's rows (fused
+  value, gradient and Hessian diagonal for small problems);
+* :mod:`ipao.optimize.problem` — the chain rule through the dose-influence matrices for whole
+  plans (:class:`FixedPhaseProblem`, :class:`ScenarioSet`, aggregators);
+* :mod:`ipao.optimize.layer_problem` — the IPAO re-optimization problem over the spots of a
+  horizon with the rest of the dose constant (:class:`LayerProblem`), its chain rule;
 * :mod:`ipao.optimize.solvers` — L-BFGS-B with a relative stopping test, projected Newton with an
   exact box QP;
 * :mod:`ipao.optimize.fourdro`, :mod:`ipao.optimize.ipo`, :mod:`ipao.optimize.ipro` — the methods;

@@ -12,7 +12,7 @@ Methods (:func:`solve_layer`):
 
 * ``"newton"`` (default, the fast exact one): :func:`ipao.optimize.solvers.projected_newton` on
   the layer's voxel footprint (its columns extracted once on the rows they touch, the objective
-  on those rows with a constant for the rest, :class:`ipao.optimize.problem.LayerProblem`);
+  on those rows with a constant for the rest, :class:`ipao.optimize.layer_problem.LayerProblem`);
   each iteration solves the box QP on the small dense generalised Hessian exactly;
 * ``"lbfgs"``: L-BFGS-B (own relative stopping test) on the same restricted problem;
 * ``"clarabel"``: the exact cvxpy + Clarabel model (:func:`ipao.optimize.reference.solve_layer_exact`),
@@ -31,8 +31,8 @@ import numpy as np
 from ..core.errors import IpaoError
 from ..dose.products import PhaseStack
 from ..model.motion import N_PHASES
+from .layer_problem import LayerProblem, LayerProblemSum, ProximalTerm
 from .objectives import ObjectiveSet
-from .problem import LayerProblem, LayerProblemSum, ProximalTerm
 from .solvers import lbfgsb, projected_newton
 
 LAYER_METHODS = ("newton", "lbfgs", "clarabel")

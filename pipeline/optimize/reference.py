@@ -94,7 +94,7 @@ def solve_layer_exact(objset: ObjectiveSet, constant_dose: np.ndarray, stack: Ph
                       layer_spots: np.ndarray, layer_phases: np.ndarray, lower: float,
                       scale: float | None = None) -> tuple[np.ndarray, float]:
     """Exact optimum of the per-layer subproblem (rows the layer touches only)."""
-    from .problem import LayerProblem
+    from .layer_problem import LayerProblem
     prob = LayerProblem(objset, constant_dose, stack, layer_spots, layer_phases)
     return solve_local_exact(prob.local_objset, prob.c, prob.A, lower, scale)
 

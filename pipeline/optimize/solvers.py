@@ -531,7 +531,7 @@ def projected_newton(problem, x0: np.ndarray, lower: float | np.ndarray,
     """Exact Newton / active-set method for a small dense problem (see module docstring).
 
     ``problem`` needs ``dose(x)``, ``A`` (rows x m, sparse), ``local`` (its ObjectiveSet on the
-    rows), ``hessian(x, d)`` and ``line(d, u, alpha)`` (:class:`ipao.optimize.problem.LayerProblem`).
+    rows), ``hessian(x, d)`` and ``line(d, u, alpha)`` (:class:`ipao.optimize.layer_problem.LayerProblem`).
     Stops when an iteration decreases f by at most ``rtol * |f|`` (on a piecewise quadratic,
     once the active pattern settles the next step is exact and the one after it is zero),
     or after ``max_iter`` iterations (default 100).

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .common import Budget, ScenarioPhases
-from .problem import LayerProblem
+from .layer_problem import LayerProblem
 from .solvers import lbfgsb, projected_newton
 
 
