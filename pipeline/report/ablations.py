@@ -136,34 +136,109 @@ def ablation_table(results_dir: str | Path, prescription_gy: float) -> pd.DataFr
     return pd.DataFrame(rows).reindex(columns=COLUMNS)
 
 
-def ablation_figure(table: pd.DataFrame, path: Path) -> Path:
-    """D98 IQR relative to IPRO's, and D98 p5 minus IPRO's, per variant and phantom."""
+def figure_groups(table: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
+    """The panels of the ablation figure: one per phantom with its controller variants, then one
+    per phantom whose spot data or plans were varied (folders ``<phantom>-<change>``), holding
+    those runs and, as their reference, the phantom's study row on the same scenario count.
+
+    Returns ``(title, rows)`` pairs; ``rows`` has a ``label`` column naming each series.
+    """
+    names = list(dict.fromkeys(table["phantom"]))
+    base = [n for n in names if not any(n.startswith(f"{o}-") for o in names if o != n)]
+    groups = []
+    for ph in base:
+        rows = table[table["phantom"] == ph].copy()
+        rows["label"] = rows["variant"]
+        groups.append((ph, rows))
+    for ph in base:
+        data = table[table["phantom"].str.startswith(f"{ph}-")].copy()
+        if data.empty:
+            continue
+        data["label"] = data["phantom"] + np.where(data["variant"] == "study", "",
+                                                   " " + data["variant"])
+        counts = set(data["scenarios"])
+        ref = table[(table["phantom"] == ph) & table["variant"].str.startswith("study")]
+        ref = ref[ref["scenarios"].isin(counts)].copy()
+        ref["label"] = ph + " " + ref["variant"]
+        groups.append((f"{ph}: spot data and plans varied", pd.concat([ref, data])))
+    return groups
+
+
+def series_colours(labels: list[str]) -> dict[str, tuple]:
+    """A distinct colour for every label (the qualitative tab10 / tab20 maps, evenly spaced hues
+    beyond 20)."""
+    import matplotlib
+
+    n = len(labels)
+    if n <= 10:
+        cols = [matplotlib.colormaps["tab10"](i) for i in range(n)]
+    elif n <= 20:
+        # the saturated half of tab20 first, then the light half: neighbours differ in hue
+        order = list(range(0, 20, 2)) + list(range(1, 20, 2))
+        cols = [matplotlib.colormaps["tab20"](order[i]) for i in range(n)]
+    else:
+        cols = [matplotlib.colors.hsv_to_rgb((i / n, 0.75, 0.8)) for i in range(n)]
+    return {lab: tuple(float(c) for c in col[:3]) for lab, col in zip(labels, cols, strict=True)}
+
+
+METRICS = (("d98_iqr_rel_ipro", "CTV D98 IQR / IPRO's (same scenarios)", 1.0),
+           ("d98_p5_minus_ipro", "CTV D98 p5 − IPRO's (points of % prescription)", 0.0))
+
+
+def ablation_axes(table: pd.DataFrame):
+    """The ablation figure, unsaved: ``(figure, [(title, axes of each metric), ...])``.
+
+    One row of panels per group of :func:`figure_groups`, one column per metric; every series
+    of a panel is one bar (one ``barh`` container, labelled) with a colour no other series of
+    the figure has, so a variant keeps its colour from phantom to phantom.
+    """
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    phantoms = list(dict.fromkeys(table["phantom"]))
-    variants = list(dict.fromkeys(table["variant"]))
-    fig, axes = plt.subplots(1, 2, figsize=(11, 0.42 * len(variants) + 1.8), sharey=True)
-    y = np.arange(len(variants))
-    h = 0.8 / max(len(phantoms), 1)
-    colors = ["#4c72b0", "#dd8452", "#55a868", "#c44e52"]
-    for j, ph in enumerate(phantoms):
-        t = table[table["phantom"] == ph].set_index("variant").reindex(variants)
-        for ax, col in zip(axes, ("d98_iqr_rel_ipro", "d98_p5_minus_ipro"), strict=True):
-            ax.barh(y + (j - (len(phantoms) - 1) / 2) * h, t[col].to_numpy(dtype=float), height=h,
-                    color=colors[j % len(colors)], label=ph)
-    axes[0].axvline(1.0, color="0.3", lw=0.8, ls="--")
-    axes[1].axvline(0.0, color="0.3", lw=0.8, ls="--")
-    axes[0].set_xlabel("CTV D98 IQR / IPRO's (same scenarios)")
-    axes[1].set_xlabel("CTV D98 p5 − IPRO's (points of % prescription)")
-    axes[0].set_yticks(y, variants)
-    axes[0].invert_yaxis()
-    axes[0].legend(loc="lower right", fontsize=8)
-    for ax in axes:
-        ax.grid(axis="x", color="0.9")
-    fig.suptitle("IPAO ablations: each row changes one choice of the study's controller")
+    groups = figure_groups(table)
+    labels = list(dict.fromkeys(lab for _, rows in groups for lab in rows["label"]))
+    colours = series_colours(labels)
+    sizes = [len(rows) for _, rows in groups]
+    fig, axes = plt.subplots(len(groups), 2, figsize=(12, 0.3 * sum(sizes) + 1.1 * len(groups) + 0.8),
+                             gridspec_kw={"height_ratios": [s + 1.5 for s in sizes]},
+                             sharex="col", squeeze=False)
+    panels = []
+    for (title, rows), row_axes in zip(groups, axes, strict=True):
+        y = np.arange(len(rows))
+        for ax, (col, _, ref) in zip(row_axes, METRICS, strict=True):
+            for yi, (_, r) in zip(y, rows.iterrows(), strict=True):
+                v = float(r[col]) if pd.notna(r[col]) else np.nan
+                ax.barh(yi, 0.0 if np.isnan(v) else v, height=0.7, color=colours[r["label"]],
+                        edgecolor="0.25", linewidth=0.4, label=r["label"])
+                if not np.isnan(v):
+                    ax.annotate(f"{v:.2f}", (v, yi), xytext=(3 if v >= 0 else -3, 0),
+                                textcoords="offset points", va="center", fontsize=7,
+                                ha="left" if v >= 0 else "right")
+            ax.axvline(ref, color="0.3", lw=0.8, ls="--")
+            ax.grid(axis="x", color="0.9")
+            ax.set_axisbelow(True)
+            ax.margins(x=0.1)
+            ax.set_ylim(len(rows) - 0.5, -0.5)
+            ticks = [lab if lab.endswith(f"({int(n)})") else f"{lab} ({int(n)})"
+                     for lab, n in zip(rows["label"], rows["scenarios"], strict=True)]
+            ax.set_yticks(y, ticks if ax is row_axes[0] else [""] * len(rows), fontsize=8)
+            ax.set_title(title if ax is row_axes[0] else "", loc="left", fontsize=10)
+        panels.append((title, list(row_axes)))
+    for ax, (_, xlabel, _) in zip(axes[-1], METRICS, strict=True):
+        ax.set_xlabel(xlabel)
+    fig.suptitle("IPAO ablations, each against IPRO on its own scenarios (scenario count in brackets)",
+                 fontsize=11)
     fig.tight_layout()
+    return fig, panels
+
+
+def ablation_figure(table: pd.DataFrame, path: Path) -> Path:
+    """D98 IQR relative to IPRO's, and D98 p5 minus IPRO's: a panel per phantom with its
+    controller variants, and one per phantom whose data or plans were varied."""
+    import matplotlib.pyplot as plt
+
+    fig, _ = ablation_axes(table)
     save_figure_atomic(fig, path)
     plt.close(fig)
     return path
