@@ -1,8 +1,9 @@
 # ipao: the study in two commands.
-#   make reproduce   the whole study (P101, P111, P114; 500 scenarios; IPAO also with the
-#                    oracle and adaptive-period predictors)  -> results/
+#   make reproduce   the whole study (P101, P111, P114; 500 scenarios)  -> results/
+#   make ablations   IPAO with the oracle and adaptive-period predictors on the same 500
+#                    scenarios, then the other IPAO ablations  -> results/ablations/
 #   make test        the test suite
-# Both create .venv and install ipao on first use.
+# Each creates .venv and installs ipao on first use.
 
 PYTHON ?= python3
 VENV   := .venv
@@ -15,8 +16,9 @@ export MPLBACKEND := Agg
 
 PHANTOMS ?= P101 P111 P114
 WORKERS  ?= 2
-# IPAO's predictor ablations, run by make reproduce on all 500 scenarios (empty: none)
-PREDICTOR_ABLATIONS ?= oracle,adaptive-period
+# IPAO's predictor ablations on all 500 scenarios: make ablations runs these (set below);
+# make reproduce none, unless given (make reproduce PREDICTOR_ABLATIONS=oracle,adaptive-period)
+ablations: PREDICTOR_ABLATIONS ?= oracle,adaptive-period
 
 ABLATIONS ?= all
 ABLATION_PHANTOMS ?= P101 P111 P114
@@ -33,7 +35,8 @@ help:
 	@echo "make reproduce        run the whole study (generate, optimize, evaluate, report)"
 	@echo "make reproduce-quick  the same on the tiny phantom with few scenarios (minutes)"
 	@echo "make test             run the test suite"
-	@echo "make ablations        the IPAO ablation study (data/ablations.toml) -> results/ablations/"
+	@echo "make ablations        the IPAO ablation study (data/ablations.toml; the predictor"
+	@echo "                      ablations on all 500 scenarios) -> results/ablations/"
 	@echo "make beyond           the study under irregular breathing and delivery-time uncertainty"
 	@echo "                      (existing data files, BEYOND_SCENARIOS) -> results/beyond/"
 	@echo "make bench            solver and replay benchmarks -> results/bench.json"

@@ -2,8 +2,9 @@
 
     python -m ipao.reproduce [--quick] [--phantoms P101 P111 P114] [--workers 2]
 
-Stages: generate -> optimize -> evaluate (study predictor, and IPAO with the oracle and the
-adaptive-period predictors on the same 500 scenarios) -> report. Each stage runs as an ``ipao``
+Stages: generate -> optimize -> evaluate (study predictor) -> report; with
+``--predictor-ablations`` (``make ablations``) also IPAO with other predictors on the same 500
+scenarios, and with ``--ablations`` the other IPAO variants. Each stage runs as an ``ipao``
 sub-process; a stage is skipped when a stamp file records the same fingerprint of its inputs
 (configuration files, input data files, the command line and the ipao source).
 """
@@ -53,10 +54,21 @@ DATA_ABLATIONS: dict[str, dict] = {
 }
 
 
-#: IPAO's predictor ablations, part of the study run itself: IPAO with a perfect and with an
-#: adaptive-period prediction on the study's own scenarios (all 500; 20 with ``--quick``), so
-#: that the predictor's share of IPAO's result is measured at the study's precision.
-STUDY_PREDICTOR_ABLATIONS = ("oracle", "adaptive-period")
+#: IPAO's predictor ablations: IPAO with a perfect and with an adaptive-period prediction on the
+#: study's own scenarios (all 500; 20 with ``--quick``), so that the predictor's share of IPAO's
+#: result is measured at the study's precision. ``make ablations`` runs them
+#: (``--predictor-ablations``); ``make reproduce`` does not: they take longer than the study.
+PREDICTOR_ABLATIONS = ("oracle", "adaptive-period")
+
+
+def resolve_ablations(spec: str, known: list[str],
+                      predictor_ablations: tuple[str, ...] = ()) -> list[str]:
+    """The IPAO variants ``--ablations spec`` names: a comma-separated list, or ``all``: every
+    variant of ``known`` (data/ablations.toml) that this run does not already run on all the
+    study's scenarios as one of its ``predictor_ablations`` (predictor variants included)."""
+    if spec.strip() == "all":
+        return [n for n in known if n not in predictor_ablations]
+    return [n for n in (t.strip() for t in spec.split(",")) if n]
 
 
 def _file_fingerprint(p: Path) -> str:
@@ -82,14 +94,14 @@ def fingerprint(stage: Stage, source: str) -> str:
 def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, results: Path,
                 ablations: list[str] | None = None, ablation_scenarios: int = 200,
                 data_ablations: list[str] | None = None, study: bool = True,
-                predictor_ablations: tuple[str, ...] = STUDY_PREDICTOR_ABLATIONS) -> list[Stage]:
-    """The study's stages (generate, optimize, evaluate with the ``predictor_ablations``,
-    default :data:`STUDY_PREDICTOR_ABLATIONS`, on all the study's scenarios, report), and with
-    ``ablations`` (names in data/ablations.toml) the IPAO ablation runs on the first
+                predictor_ablations: tuple[str, ...] = ()) -> list[Stage]:
+    """The study's stages (generate, optimize, evaluate, report); IPAO as each of
+    ``predictor_ablations`` (e.g. :data:`PREDICTOR_ABLATIONS`) on all the study's scenarios;
+    with ``ablations`` (names in data/ablations.toml) the IPAO ablation runs on the first
     ``ablation_scenarios`` scenarios; ``data_ablations`` (names in :data:`DATA_ABLATIONS`) add
     runs on changed spot data or plans. ``study=False``: the ablations (and the report) only, on
-    a study run that exists. In a study run a predictor ablation named in ``ablations`` runs
-    once, on the study's scenarios.
+    a study run that exists. A variant named in both ``predictor_ablations`` and ``ablations``
+    runs once, on all the study's scenarios.
     """
     exp = data_file("experiment.toml")
     stages: list[Stage] = []
@@ -106,16 +118,16 @@ def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, resu
             stages.append(Stage(f"optimize {ph}", "optimize",
                                 ["optimize", str(h5), "--method", "all", *budget, "--config",
                                  str(exp), "--no-progress"],
-                                [h5, exp], [h5]))
+                                [h5, exp], _plan_files(h5)))
             stages.append(Stage(f"evaluate {ph} (study)", "evaluate",
                                 ["evaluate", str(h5), "--methods", "4dro,ipo,ipro,ipao",
                                  "--predictor", "study", "--workers", str(workers), "--out",
                                  str(results / ph), "--force", *scen],
-                                [h5, exp], [results / ph]))
-            # the configured 500 scenarios (20 with --quick), as the study's own evaluate
-            stages.extend(_ablation_stages(ph, h5, exp, workers, results,
-                                           list(predictor_ablations), 20 if quick else None))
-        extra = [n for n in ablations or [] if not (study and n in predictor_ablations)]
+                                [h5, exp, *_plan_files(h5)], [results / ph]))
+        # the configured 500 scenarios (20 with --quick), as the study's own evaluate
+        stages.extend(_ablation_stages(ph, h5, exp, workers, results,
+                                       list(predictor_ablations), 20 if quick else None))
+        extra = [n for n in ablations or [] if n not in predictor_ablations]
         stages.extend(_ablation_stages(ph, h5, exp, workers, results, extra,
                                        20 if quick else ablation_scenarios))
         stages.extend(_data_ablation_stages(ph, h5, exp, workers, data, results,
@@ -127,12 +139,18 @@ def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, resu
     return stages
 
 
+def _plan_files(h5: Path, methods: tuple[str, ...] = ("4dro", "ipo", "ipro")) -> list[Path]:
+    """The sidecar plan files of spot file ``h5``: what an optimize stage writes (the spot file
+    itself is only read) and what the stages that evaluate plans read."""
+    from .core.store import plan_file
+    return [plan_file(h5, m) for m in methods]
+
+
 def _ablation_stages(ph: str, h5: Path, exp: Path, workers: int, results: Path, names: list[str],
                      n_scenarios: int | None) -> list[Stage]:
     """Every named IPAO variant on phantom ``ph``; 'study' is the study run's own IPAO rows.
     ``n_scenarios``: the first N of the study's scenarios; None: all of them (as configured)."""
     from .core.config import load_ablations
-    from .core.store import plan_file
 
     variants = load_ablations()
     abl = data_file("ablations.toml")
@@ -142,7 +160,7 @@ def _ablation_stages(ph: str, h5: Path, exp: Path, workers: int, results: Path, 
         stages.append(Stage(f"optimize {ph} (4dro converged)", "optimize",
                             ["optimize", str(h5), "--method", "4dro", "--budget", "converge",
                              "--store-as", "4dro-converge", "--config", str(exp), "--no-progress"],
-                            [h5, exp], [plan_file(h5, "4dro-converge")]))
+                            [h5, exp], _plan_files(h5, ("4dro-converge",))))
     for name in names:
         if name == "study":
             continue
@@ -150,7 +168,9 @@ def _ablation_stages(ph: str, h5: Path, exp: Path, workers: int, results: Path, 
                             ["evaluate", str(h5), "--ablation", name,
                              *([] if n_scenarios is None else ["--scenarios", str(n_scenarios)]),
                              "--workers", str(workers), "--out", str(out), "--force"],
-                            [h5, exp, abl], [out]))
+                            [h5, exp, abl, *_plan_files(h5, tuple(dict.fromkeys(
+                                ("4dro", "ipo", "ipro", variants[name].start_plan))))],
+                            [out]))
     return stages
 
 
@@ -182,12 +202,13 @@ def _data_ablation_stages(ph: str, h5: Path, exp: Path, workers: int, data: Path
         out = results / "ablations" / folder
         stages.append(Stage(f"optimize {folder}", "optimize",
                             ["optimize", str(target), "--method", "all", "--budget", "study",
-                             "--config", str(cfg_in), "--no-progress"], [target, cfg_in], [target]))
+                             "--config", str(cfg_in), "--no-progress"], [target, cfg_in],
+                            _plan_files(target)))
         stages.append(Stage(f"ablation {folder}", "evaluate",
                             ["evaluate", str(target), "--methods", "ipro,ipao", "--predictor",
                              "study", "--scenarios", str(n_scenarios), "--config", str(cfg_in),
                              "--workers", str(workers), "--out", str(out), "--force"],
-                            [target, cfg_in], [out]))
+                            [target, cfg_in, *_plan_files(target)], [out]))
     return stages
 
 
@@ -408,12 +429,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--ablations", default="",
                     help="comma-separated IPAO ablations of data/ablations.toml to run after the "
-                         "study ('all': every one that is not part of the study; the study runs "
-                         + " and ".join(STUDY_PREDICTOR_ABLATIONS) + " on all its scenarios)")
-    ap.add_argument("--predictor-ablations", default=",".join(STUDY_PREDICTOR_ABLATIONS),
-                    help="IPAO predictor ablations run as part of the study, on all its scenarios "
-                         "(default: %(default)s; '' for none: together they take about twice as "
-                         "long as the study's own evaluate stages)")
+                         "study, on --ablation-scenarios ('all': every one that "
+                         "--predictor-ablations does not run already, predictor variants included)")
+    ap.add_argument("--predictor-ablations", default="",
+                    help="IPAO predictor ablations to run on all the study's scenarios (make "
+                         "ablations: " + ",".join(PREDICTOR_ABLATIONS) + "; default none: "
+                         "together they take longer than the study itself)")
     ap.add_argument("--ablation-scenarios", type=int, default=200,
                     help="scenarios of each ablation run (the first N of the evaluation seed's; "
                          "the study itself always uses the configured 500)")
@@ -434,10 +455,9 @@ def main(argv: list[str] | None = None) -> int:
     stamps = results / ".stamps"
     from .core.config import load_ablations
     known = list(load_ablations())
-    # 'all': every variant that is not already part of the study run
-    names = ([n for n in known if n not in STUDY_PREDICTOR_ABLATIONS] if args.ablations == "all"
-             else [n for n in args.ablations.split(",") if n])
-    predictors = tuple(n for n in args.predictor_ablations.split(",") if n)
+    predictors = tuple(dict.fromkeys(n.strip() for n in args.predictor_ablations.split(",")
+                                     if n.strip()))
+    names = resolve_ablations(args.ablations, known, predictors)
     unknown = [n for n in (*names, *predictors) if n not in known]
     if unknown:
         print(f"error: unknown ablation(s) {', '.join(unknown)} (known: {', '.join(known)})",
@@ -496,16 +516,19 @@ def main(argv: list[str] | None = None) -> int:
             "stages": [{"stage": n, "status": st, "seconds": round(dt, 1)} for n, st, dt in timings],
             "total_seconds": round(total, 1), "peak_memory_mb_children": peak_memory_mb(children=True),
             "speed_probe_gbs": round(probe, 2)}
-    # the study's record (run_info.json) is that of the last run that ran a stage of the study,
-    # its predictor ablations included; a run that ran further ablations is also appended to
+    # the study's record (run_info.json) is that of the last run that ran a stage of the study;
+    # a run that ran ablations (the predictor ones too) is also appended to
     # ablations/run_info.json (often run phantom by phantom: that record keeps every run)
     study_names = {st.name for st in plan_stages(phantoms, args.quick, args.workers, Path("."),
-                                                 Path("."), predictor_ablations=predictors)} \
-        - {"report"}
+                                                 Path("."))} - {"report"}
     ran = {name for name, status, _ in timings if status == "ran"} - {"report"}
     records = []
     if not args.ablations_only and ran & study_names:
-        records.append((results / "run_info.json", info))
+        # the study's stages only, so that its record gives the time of the study itself
+        mine = [r for r in info["stages"] if r["stage"] in study_names | {"report"}]
+        records.append((results / "run_info.json",
+                        {**info, "stages": mine,
+                         "total_seconds": round(sum(r["seconds"] for r in mine), 1)}))
     extra = ran if args.ablations_only else ran - study_names
     if extra:
         record = results / "ablations" / "run_info.json"

@@ -15,7 +15,8 @@ def quick_run(tmp_path_factory):
     data, res = root / "data", root / "results"
     data.mkdir()
     cmd = [sys.executable, "-m", "ipao.reproduce", "--quick", "--workers", "2",
-           "--data", str(data), "--results", str(res), "--ablations", "oracle,adaptive-period"]
+           "--data", str(data), "--results", str(res),
+           "--predictor-ablations", "oracle,adaptive-period", "--ablations", "oracle"]
     return res, cmd, subprocess.run(cmd, capture_output=True, text=True, timeout=900)
 
 
@@ -29,13 +30,14 @@ def test_reproduce_quick(quick_run):
               "ablations/tiny/scenarios_adaptive-period.csv", "ablations.csv",
               "figures/ablations.png", "run_info.json"):
         assert (res / f).exists(), f
-    # the predictor ablations are part of the study run: named again they run once, and the
-    # run is the study's record, not an ablation record
+    # a predictor ablation named again in --ablations runs once; the study's record holds the
+    # study's stages only (its time is the study's), the ablation record the predictor ones
     assert r.stdout.count("ablation tiny (oracle):") == 1
-    assert not (res / "ablations" / "run_info.json").exists()
     import json
     stages = [s["stage"] for s in json.loads((res / "run_info.json").read_text())["stages"]]
-    assert "ablation tiny (adaptive-period)" in stages
+    assert stages == ["generate tiny", "optimize tiny", "evaluate tiny (study)", "report"]
+    runs = json.loads((res / "ablations" / "run_info.json").read_text())["runs"]
+    assert "ablation tiny (adaptive-period)" in [s["stage"] for s in runs[-1]["stages"]]
     summary = pd.read_csv(res / "summary.csv")
     assert set(summary.method) == {"4dro", "ipo", "ipro", "ipao"}
     abl = pd.read_csv(res / "ablations.csv")
@@ -205,19 +207,85 @@ def test_expected_time_takes_each_stage_from_the_last_run_that_ran_it(tmp_path):
                    "ablation P1 (trust-region)": 60.0}
 
 
-def test_study_plan_has_the_predictor_ablations_on_all_scenarios():
+def test_predictor_ablations_run_on_all_scenarios_when_asked_and_not_by_default():
     from pathlib import Path
 
-    from ipao.reproduce import STUDY_PREDICTOR_ABLATIONS, plan_stages
-    st = plan_stages(["P101"], False, 2, Path("d"), Path("r"), ["oracle", "trust-region"], 200)
+    from ipao.reproduce import PREDICTOR_ABLATIONS, plan_stages
+    st = plan_stages(["P101"], False, 2, Path("d"), Path("r"), ["oracle", "trust-region"], 200,
+                     predictor_ablations=PREDICTOR_ABLATIONS)
     by = {s.name: s.argv for s in st}
-    for name in STUDY_PREDICTOR_ABLATIONS:
+    for name in PREDICTOR_ABLATIONS:
         argv = by[f"ablation P101 ({name})"]
         assert "--scenarios" not in argv  # the configured 500, as the study's own evaluate
     assert by["ablation P101 (trust-region)"][by["ablation P101 (trust-region)"].index("--scenarios") + 1] == "200"
     assert [s.name for s in st].count("ablation P101 (oracle)") == 1
-    none = plan_stages(["P101"], False, 2, Path("d"), Path("r"), predictor_ablations=())
-    assert not [s for s in none if s.name.startswith("ablation")]
+    # the default (make reproduce): the study, no ablation at all
+    none = plan_stages(["P101"], False, 2, Path("d"), Path("r"))
+    assert [s.name for s in none] == ["generate P101", "optimize P101", "evaluate P101 (study)",
+                                      "report"]
     only = plan_stages(["P101"], False, 2, Path("d"), Path("r"), ["oracle"], 200, study=False)
     assert [s.name for s in only] == ["ablation P101 (oracle)", "report"]
     assert "200" in only[0].argv
+    # on an existing study (--ablations-only) a predictor ablation runs on all its scenarios
+    only = plan_stages(["P101"], False, 2, Path("d"), Path("r"), study=False,
+                       predictor_ablations=("oracle",))
+    assert [s.name for s in only] == ["ablation P101 (oracle)", "report"]
+    assert "--scenarios" not in only[0].argv
+
+
+def test_ablations_all_means_every_variant_this_run_does_not_run_already():
+    """``--ablations all`` with no predictor ablations includes the predictor variants (before,
+    a fixed list left them out, so ``--predictor-ablations "" --ablations all`` ran the oracle
+    nowhere); with predictor ablations, those run once, on all scenarios."""
+    from ipao.core.config import load_ablations
+    from ipao.reproduce import resolve_ablations
+    known = list(load_ablations())
+    assert {"oracle", "adaptive-period", "trust-region"} <= set(known)
+    assert resolve_ablations("all", known) == known
+    some = resolve_ablations("all", known, ("oracle",))
+    assert "oracle" not in some and "adaptive-period" in some and len(some) == len(known) - 1
+    assert resolve_ablations("oracle, trust-region", known, ("oracle",)) == ["oracle",
+                                                                           "trust-region"]
+
+
+def test_the_stages_see_the_sidecar_plans():
+    """optimize writes the plan files, not the spot file: they are its outputs (a deleted plan
+    re-runs it) and inputs of every stage that evaluates plans (a new plan re-runs those)."""
+    from pathlib import Path
+
+    from ipao.core.store import plan_file
+    from ipao.reproduce import plan_stages
+    d = Path("d")
+    st = {s.name: s for s in plan_stages(["P101"], False, 2, d, Path("r"),
+                                         ["start-4dro-converged", "oracle"], 200,
+                                         ["filtering-off"])}
+    plans = [plan_file(d / "P101.h5", m) for m in ("4dro", "ipo", "ipro")]
+    assert st["optimize P101"].outputs == plans
+    for name in ("evaluate P101 (study)", "ablation P101 (oracle)"):
+        assert set(plans) <= set(st[name].inputs), name
+    conv = plan_file(d / "P101.h5", "4dro-converge")
+    assert st["optimize P101 (4dro converged)"].outputs == [conv]
+    assert conv in st["ablation P101 (start-4dro-converged)"].inputs
+    var = [plan_file(d / "P101-filtering-off.h5", m) for m in ("4dro", "ipo", "ipro")]
+    assert st["optimize P101-filtering-off"].outputs == var
+    assert set(var) <= set(st["ablation P101-filtering-off"].inputs)
+
+
+def test_make_reproduce_runs_no_predictor_ablation_and_make_ablations_both():
+    import shutil
+    from pathlib import Path
+
+    if shutil.which("make") is None:
+        pytest.skip("no make")
+    repo = Path(__file__).resolve().parents[1]
+
+    def dry(*args):
+        r = subprocess.run(["make", "-n", "-s", "-C", str(repo), *args], capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 0, r.stderr
+        return r.stdout
+
+    assert '--predictor-ablations ""' in dry("reproduce")
+    assert '--predictor-ablations "oracle,adaptive-period"' in dry("ablations")
+    assert '--predictor-ablations ""' in dry("ablations", "PREDICTOR_ABLATIONS=")
+    assert '--predictor-ablations "oracle"' in dry("reproduce", "PREDICTOR_ABLATIONS=oracle")
