@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ConfigError
-from .store import REQUIRED_ROIS
+from .schema import REQUIRED_ROIS
 
 
 def _packaged_data() -> Path:

@@ -1,22 +1,15 @@
-"""The HDF5 spot-data layout, in one place (documented for other tools in docs/data-format.md).
+"""The spot-data file ``data/<phantom>.h5``: write, read, validate, the extra-amplitude phases.
 
-Everything that reads or writes ``data/<phantom>.h5`` goes through this module. Writes are atomic:
-the file is written under a temporary name in the same directory and renamed over the target,
-so a reader never sees a half-written file. Plans live beside the spot file, one small HDF5 file
-per plan in the sidecar directory ``data/<phantom>.plans/<method>.h5`` (:func:`plan_file`), each
-written atomically on its own, so storing a plan writes about the plan's own size and never
-copies the spot file; every reader finds plans through :func:`read_plan` / :func:`list_plans`
-(which also read plans that older versions stored under ``/plans`` of the spot file). Reads validate the schema version, the presence,
-shape and dtype of every dataset and the finiteness and sign of the dose-influence matrices, and
-fail with a one-line :class:`ipao.errors.StoreError`.
+Part of :mod:`ipao.core.store` (import from there; the layout is docs/data-format.md). Writes
+are atomic (:func:`ipao.core.atomic.atomic_path`). Reads validate the schema version, the
+presence, shape and dtype of every dataset and the finiteness and sign of the dose-influence
+matrices, and fail with a one-line :class:`ipao.errors.StoreError`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
-import os
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,22 +18,12 @@ import h5py
 import numpy as np
 import scipy.sparse as sp
 
-from .atomic import atomic_path
-from .errors import StoreError
-from .sparse import csc_view
-
-FORMAT_NAME = "ipao-spot-data"
-SCHEMA_VERSION = 1
-PLAN_FORMAT_NAME = "ipao-plan"
-PLAN_SCHEMA_VERSION = 1
-N_PHASES = 10
-REQUIRED_ROIS = ("CTV", "CTV+1cm", "heart", "esophagus", "healthy lung")
-
-
-
-# --------------------------------------------------------------------------------------------
-# the in-memory objects
-# --------------------------------------------------------------------------------------------
+from ..atomic import atomic_path
+from ..config import MIN_PERIOD_S, check_phantom_name
+from ..errors import ConfigError, StoreError
+from ..schema import FORMAT_NAME, N_PHASES, REQUIRED_ROIS, SCHEMA_VERSION
+from ..sparse import csc_view
+from .typed import _dataset, _group, _plain_attr, _safe_attrs, _write_attrs, open_h5, typed_attr
 
 
 @dataclass
@@ -112,42 +95,6 @@ class SpotData:
     @property
     def n_phases(self) -> int:
         return len(self.dose_influence)
-
-
-@dataclass
-class Plan:
-    """A stored plan: weights (MU, delivery order) with its history and attributes.
-
-    Attributes
-    ----------
-    weights : (n_spots,) float64
-        One weight per spot of the file's spot table, MU; 0 for spots outside the plan.
-    spots : (m,) int64 or None
-        Sorted indices (into the spot table) of the spots the plan uses: the ones spot
-        filtering kept (docs/method.md §7.1.1). Spots outside are not delivered and take no
-        delivery time. ``None``: every spot of the table.
-    """
-
-    method: str
-    weights: np.ndarray
-    attrs: dict[str, Any] = field(default_factory=dict)
-    arrays: dict[str, np.ndarray] = field(default_factory=dict)
-    spots: np.ndarray | None = None
-
-    @property
-    def spot_index(self) -> np.ndarray:
-        """The plan's spot indices, (m,) int64 (all spots when ``spots`` is None)."""
-        return np.arange(self.weights.size) if self.spots is None else self.spots
-
-
-# --------------------------------------------------------------------------------------------
-# writing
-# --------------------------------------------------------------------------------------------
-
-
-def _write_attrs(obj, attrs: dict[str, Any]) -> None:
-    for k, v in attrs.items():
-        obj.attrs[k] = v
 
 
 def write_spot_data(path: str | Path, data: SpotData, compression: str | None = None,
@@ -309,292 +256,6 @@ def _extra_amplitudes(h5: h5py.File, src: str) -> tuple[float, ...]:
         raise StoreError(f"{src}: '/{EXTRA_DOSE_GROUP}' amplitudes {amps} must increase strictly "
                          f"from above 0.9 (at most {MAX_EXTRA_AMPLITUDES})")
     return amps
-
-
-def plans_dir(path: str | Path) -> Path:
-    """The sidecar directory of a spot file's plans: ``<dir>/<stem>.plans``, beside the real file
-    when ``path`` is a symbolic link (so the linked file's plans are the file's own)."""
-    path = Path(os.path.realpath(path))
-    return path.with_name(path.stem + ".plans")
-
-
-def plan_file(path: str | Path, method: str) -> Path:
-    """The file of plan ``method`` of spot file ``path``: ``<dir>/<stem>.plans/<method>.h5``."""
-    return plans_dir(path) / f"{method}.h5"
-
-
-def _spot_file_identity(path: str | Path) -> tuple[int, str]:
-    """(number of spots, identity string) of a spot file, so that a plan made for another
-    version of the file (regenerated) is refused rather than silently applied."""
-    import hashlib
-    with open_h5(path) as h5:
-        if "spots/field" not in h5:
-            raise StoreError(f"{path}: missing dataset '/spots/field'")
-        h = hashlib.sha256()
-        for k in ("field", "layer", "energy_mev", "y_cm", "z_cm"):
-            if f"spots/{k}" in h5:
-                h.update(np.ascontiguousarray(h5[f"spots/{k}"][()]).tobytes())
-        created = h5.attrs.get("created_utc", "")
-        created = created.decode() if isinstance(created, bytes) else str(created)
-        return int(h5["spots/field"].shape[0]), f"{created}/{h.hexdigest()[:16]}"
-
-
-def _check_plan_spots(src: str, method: str, weights: np.ndarray, spots) -> np.ndarray | None:
-    if spots is None:
-        return None
-    idx = np.asarray(spots)
-    if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
-        raise StoreError(f"{src}: plan '{method}' spot set must be a 1-d integer array")
-    idx = idx.astype(np.int64)
-    if idx.size == 0 or idx[0] < 0 or idx[-1] >= weights.size or np.any(np.diff(idx) <= 0):
-        raise StoreError(f"{src}: plan '{method}' spot set must be sorted unique indices in "
-                         f"0..{weights.size - 1}")
-    outside = np.ones(weights.size, dtype=bool)
-    outside[idx] = False
-    if np.any(weights[outside] != 0.0):
-        raise StoreError(f"{src}: plan '{method}' has non-zero weights on "
-                         f"{int(np.count_nonzero(weights[outside]))} spots outside its spot set")
-    return idx
-
-
-def write_plan(path: str | Path, plan: Plan) -> Path:
-    """Store ``plan`` for spot file ``path`` in its own sidecar file, atomically.
-
-    The plan file (:func:`plan_file`) is written under a temporary name beside its target and
-    renamed over it, so a crash leaves the previous version of that plan intact and the other
-    plans and the spot file untouched; the bytes written are the plan's own (weights, spot set,
-    histories, attributes) plus HDF5 headers. Returns the plan file's path.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise StoreError(f"{path}: spot-data file not found")
-    w = np.asarray(plan.weights, dtype=np.float64)
-    if not np.all(np.isfinite(w)):
-        raise StoreError(f"{path}: plan '{plan.method}' has non-finite weights")
-    n_spots, identity = _spot_file_identity(path)
-    if w.shape != (n_spots,):
-        raise StoreError(f"{path}: plan '{plan.method}' has {w.size} weights, the spot table has "
-                         f"{n_spots}")
-    check_plan_weights(w, str(path), plan.method)
-    spots = _check_plan_spots(str(path), plan.method, w, plan.spots)
-    target = plan_file(path, plan.method)
-    with atomic_path(target) as tmp, h5py.File(tmp, "w") as h5:
-        h5.attrs["format"] = PLAN_FORMAT_NAME
-        h5.attrs["schema_version"] = PLAN_SCHEMA_VERSION
-        h5.attrs["method"] = plan.method
-        h5.attrs["spot_file"] = path.name
-        h5.attrs["spot_file_identity"] = identity
-        h5.attrs["n_spots"] = n_spots
-        g = h5.create_group("plan")
-        g.create_dataset("weights", data=w)
-        if spots is not None:
-            g.create_dataset("spots", data=spots)
-        a = g.create_group("arrays")
-        for k, arr in plan.arrays.items():
-            a.create_dataset(k, data=np.asarray(arr))
-        _write_attrs(g, plan.attrs)
-    return target
-
-
-# --------------------------------------------------------------------------------------------
-# reading and validation
-# --------------------------------------------------------------------------------------------
-
-
-# ---- the typed reader: every attribute and dataset is checked before its value is used ------
-
-# dtype kinds accepted for each expected type (numpy's dtype.kind letters)
-_KINDS = {"int": "iu", "float": "iuf", "bool": "b", "str": "SUO"}
-_KIND_NAMES = {"i": "integer", "u": "unsigned integer", "f": "float", "c": "complex",
-               "b": "boolean", "S": "bytes", "U": "string", "O": "object/string",
-               "V": "compound/opaque", "M": "datetime", "m": "timedelta"}
-# Plans hold MU per spot; real spots carry 0.01-100 MU. Far above this, delivery times stop
-# being computable (alpha(x) x overflows the millisecond clock) and the plan is not a plan.
-MAX_SPOT_WEIGHT_MU = 1.0e4
-
-
-def _describe(value) -> str:
-    if isinstance(value, h5py.Empty):
-        return "an empty (null) value"
-    if isinstance(value, str | bytes | np.bytes_):
-        return f"the string {value[:40]!r}"
-    arr = np.asarray(value)
-    kind = _KIND_NAMES.get(arr.dtype.kind, str(arr.dtype))
-    return f"{kind} of shape {arr.shape}" if arr.shape else f"{kind} {arr.item()!r}"[:80]
-
-
-def typed_value(value, src: str, where: str, kind: str, shape: tuple | None = None,
-                lo: float | None = None, hi: float | None = None, lo_open: bool = False,
-                finite: bool = True):
-    """Check the type, shape and range of a value read from HDF5; return it converted.
-
-    Parameters
-    ----------
-    value : object
-        As h5py returns it (numpy scalar or array, ``str``, ``bytes``, ``h5py.Empty``).
-    src, where : str
-        File and object (``"/geometry@grid_shape"``) for the message.
-    kind : {"int", "float", "bool", "str"}
-    shape : tuple or None
-        Expected shape; ``None`` entries match any length, ``()`` a scalar (a one-element
-        array is accepted for a scalar). ``None``: any shape.
-    lo, hi, lo_open : float or None, bool
-        Allowed range ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``) of every element; floats
-        must also be finite (unless ``finite`` is false).
-
-    Returns
-    -------
-    ``str``, Python ``int``/``float``/``bool`` for a scalar, else an int64/float64/bool array.
-
-    Raises
-    ------
-    StoreError
-        Wrong kind (e.g. a string where a number belongs, complex, bytes), shape or range.
-    """
-    if isinstance(value, h5py.Empty):
-        raise StoreError(f"{src}: '{where}' is {_describe(value)}, expected a {kind}")
-    if kind == "str":
-        if isinstance(value, np.ndarray) and value.size == 1 and value.dtype.kind in "SUO":
-            value = value.reshape(()).item()
-        if isinstance(value, bytes | np.bytes_):
-            try:
-                value = bytes(value).decode("utf-8")
-            except UnicodeDecodeError:
-                raise StoreError(f"{src}: '{where}' is not UTF-8 text") from None
-        if not isinstance(value, str):
-            raise StoreError(f"{src}: '{where}' is {_describe(value)}, expected a string")
-        return value
-    arr = np.asarray(value)
-    if arr.dtype.kind not in _KINDS[kind]:
-        raise StoreError(f"{src}: '{where}' is {_describe(value)}, expected {'an' if kind == 'int' else 'a'} "
-                         f"{kind}{' array' if shape else ''}")
-    if shape == () and arr.size == 1:
-        arr = arr.reshape(())
-    if shape is not None and (arr.ndim != len(shape) or any(
-            want is not None and have != want for have, want in zip(arr.shape, shape, strict=True))):
-        want_text = "a scalar" if shape == () else "shape (" + ", ".join(
-            "n" if w is None else str(w) for w in shape) + ("," if len(shape) == 1 else "") + ")"
-        raise StoreError(f"{src}: '{where}' has shape {arr.shape}, expected {want_text}")
-    if kind == "float":
-        arr = arr.astype(np.float64)
-        if finite and not np.all(np.isfinite(arr)):
-            raise StoreError(f"{src}: '{where}' has NaN/Inf values")
-    elif kind == "int" and arr.size and (arr.max() > np.iinfo(np.int64).max):
-        raise StoreError(f"{src}: '{where}' holds integers beyond 64 bits")
-    if kind in ("int", "float") and arr.size and (
-            (lo is not None and (arr.min() < lo or (lo_open and arr.min() == lo)))
-            or (hi is not None and arr.max() > hi)):
-        left = "(" if lo_open else "["
-        raise StoreError(f"{src}: '{where}' has values outside {left}{lo}, {hi}] "
-                         f"(min {arr.min()}, max {arr.max()})")
-    if kind == "int":
-        arr = arr.astype(np.int64)
-    return arr.item() if arr.ndim == 0 else arr
-
-
-def _group(h5, key: str, src: str) -> h5py.Group:
-    """``h5[key]``, which must be a group (not a dataset or a link to nothing)."""
-    try:
-        obj = h5[key] if key in h5 else None
-    except (KeyError, OSError):
-        obj = None
-    if obj is None:
-        raise StoreError(f"{src}: missing group '/{key}'")
-    if not isinstance(obj, h5py.Group):
-        raise StoreError(f"{src}: '/{key}' is a dataset, expected a group")
-    return obj
-
-
-def typed_attr(obj, key: str, src: str, where: str, kind: str, shape: tuple | None = None,
-               default=None, **limits):
-    """Attribute ``key`` of ``obj`` read through :func:`typed_value` (``default`` if absent and
-    given, else a missing attribute is an error)."""
-    if key not in obj.attrs:
-        if default is not None:
-            return default
-        raise StoreError(f"{src}: missing attribute '{key}' on '{where}'")
-    try:
-        value = obj.attrs[key]
-    except (OSError, TypeError, ValueError) as exc:
-        raise StoreError(f"{src}: cannot read attribute '{key}' on '{where}' ({str(exc)[:80]})") from None
-    return typed_value(value, src, f"/{where.strip('/')}@{key}", kind, shape, **limits)
-
-
-def _plain_attr(value):
-    """A provenance/plan attribute as a plain Python value (scalars unwrapped, bytes decoded)."""
-    if isinstance(value, h5py.Empty):
-        return None
-    if isinstance(value, bytes | np.bytes_):
-        return bytes(value).decode("utf-8", "replace")
-    if isinstance(value, np.ndarray):
-        return value.reshape(()).item() if value.size == 1 and value.ndim <= 1 and \
-            value.dtype.kind in "iufbSUO" else value
-    return value.item() if hasattr(value, "item") and np.ndim(value) == 0 else value
-
-
-@contextlib.contextmanager
-def open_h5(path: str | Path) -> Iterator[h5py.File]:
-    """Open an ipao spot-data file for reading, with one-line errors for the usual failures."""
-    path = Path(path)
-    if not path.exists():
-        raise StoreError(f"{path}: file not found")
-    if path.is_dir():
-        raise StoreError(f"{path}: is a directory, expected an HDF5 file")
-    if not os.access(path, os.R_OK):
-        raise StoreError(f"{path}: file is not readable (permission denied)")
-    try:
-        h5 = h5py.File(path, "r")
-    except OSError as exc:
-        kind = "truncated or corrupt HDF5 file" if h5py.is_hdf5(path) else "not an HDF5 file"
-        raise StoreError(f"{path}: {kind} ({str(exc).splitlines()[0][:120]})") from None
-    try:
-        fmt = _plain_attr(h5.attrs["format"]) if "format" in h5.attrs else None
-        if not isinstance(fmt, str) or fmt != FORMAT_NAME:
-            shown = fmt if isinstance(fmt, str | None) else _describe(fmt)
-            raise StoreError(f"{path}: not an ipao spot-data file (attribute 'format' is {shown!r})")
-        if "schema_version" not in h5.attrs:
-            raise StoreError(f"{path}: missing or invalid schema_version attribute")
-        version = typed_attr(h5, "schema_version", str(path), "/", "int", (), lo=1, hi=2**31)
-        if version > SCHEMA_VERSION:
-            raise StoreError(f"{path}: schema version {version} is newer than this ipao supports "
-                             f"({SCHEMA_VERSION}); upgrade ipao")
-        if version < 1:
-            raise StoreError(f"{path}: missing or invalid schema_version attribute")
-        yield h5
-    finally:
-        h5.close()
-
-
-def _dataset(h5: h5py.File, key: str, src: str, ndim: int | None = None,
-             kind: str | None = None) -> np.ndarray:
-    """Dataset ``/key`` as an array; its dtype kind (``kind`` as in :func:`typed_value`) and
-    number of dimensions are checked before it is read."""
-    try:
-        obj = h5[key] if key in h5 else None
-    except (KeyError, OSError, TypeError):
-        obj = None  # a path through a dataset, a broken link
-    if obj is None:
-        raise StoreError(f"{src}: missing dataset '/{key}'")
-    if not isinstance(obj, h5py.Dataset):
-        raise StoreError(f"{src}: '/{key}' is a group, expected a dataset")
-    if kind is not None and obj.dtype.kind not in _KINDS[kind]:
-        raise StoreError(f"{src}: '/{key}' has dtype {obj.dtype} "
-                         f"({_KIND_NAMES.get(obj.dtype.kind, 'unknown')}), expected {kind}")
-    if ndim is not None and obj.ndim != ndim:
-        raise StoreError(f"{src}: '/{key}' has {obj.ndim} dimensions, expected {ndim}")
-    try:
-        arr = obj[()]
-    except (OSError, TypeError, ValueError) as exc:
-        raise StoreError(f"{src}: cannot read '/{key}' (file truncated or corrupt: {str(exc)[:80]})") from None
-    if ndim is not None and np.ndim(arr) != ndim:
-        raise StoreError(f"{src}: '/{key}' has {np.ndim(arr)} dimensions, expected {ndim}")
-    return arr
-
-
-def _attr(obj, key: str, src: str, where: str):
-    if key not in obj.attrs:
-        raise StoreError(f"{src}: missing attribute '{key}' on '{where}'")
-    return obj.attrs[key]
 
 
 def _read_matrices(h5: h5py.File, keys: list[str], n_vox: int, n_spots: int,
@@ -769,8 +430,6 @@ def read_spot_data(path: str | Path, matrices: bool = True, extras: bool = False
 
 def _stored_name(h5: h5py.File, path: str | Path) -> str:
     """The phantom name attribute (a plain file name: it names results/<name>/)."""
-    from .config import ConfigError, check_phantom_name
-
     if "name" not in h5.attrs:
         return Path(path).stem
     name = typed_attr(h5, "name", str(path), "/", "str")
@@ -778,15 +437,6 @@ def _stored_name(h5: h5py.File, path: str | Path) -> str:
         return check_phantom_name(name, f"{path}: attribute 'name'")
     except ConfigError as exc:
         raise StoreError(str(exc)) from None
-
-
-def _safe_attrs(obj) -> list[tuple[str, Any]]:
-    """``obj.attrs.items()`` without the attributes h5py cannot read (those are skipped)."""
-    out = []
-    for k in obj.attrs:
-        with contextlib.suppress(OSError, TypeError, ValueError):
-            out.append((k, obj.attrs[k]))
-    return out
 
 
 def validate_spot_data(data: SpotData, src: str, n_phases: int | None = None,
@@ -849,8 +499,6 @@ def validate_spot_data(data: SpotData, src: str, n_phases: int | None = None,
         raise StoreError(f"{src}: spots of one energy layer have different energies in '/spots'")
     if not 0 <= data.reference_phase < n_phases:
         raise StoreError(f"{src}: reference_phase {data.reference_phase} outside 0..{n_phases - 1}")
-    from .config import MIN_PERIOD_S
-
     if not (data.mean_period_s > 0 and data.sd_period_s >= 0
             and data.mean_period_s - 2 * data.sd_period_s >= MIN_PERIOD_S):
         raise StoreError(f"{src}: motion periods must satisfy mean - 2*sd >= {MIN_PERIOD_S} s, sd >= 0 "
@@ -872,106 +520,3 @@ def _validate_matrix(phase: int, mat, n_vox: int, n_spots: int, src: str) -> Non
         raise StoreError(f"{src}: dose matrix of phase {phase} has NaN/Inf entries")
     if np.any(d < 0):
         raise StoreError(f"{src}: dose matrix of phase {phase} has negative entries")
-
-
-def list_plans(path: str | Path) -> list[str]:
-    """Methods with a stored plan for spot file ``path`` (sidecar files and legacy groups)."""
-    with open_h5(path) as h5:
-        legacy = set(_group(h5, "plans", str(path))) if "plans" in h5 else set()
-    d = plans_dir(path)
-    side = {p.stem for p in d.glob("*.h5")} if d.is_dir() else set()
-    return sorted(legacy | side)
-
-
-def _read_plan_file(file: Path, spot_path: str | Path, method: str):
-    src = str(file)
-    try:
-        h5 = h5py.File(file, "r")
-    except OSError as exc:
-        raise StoreError(f"{src}: unreadable plan file ({str(exc).splitlines()[0][:100]})") from None
-    with h5:
-        fmt = h5.attrs.get("format")
-        fmt = fmt.decode() if isinstance(fmt, bytes) else fmt
-        if fmt != PLAN_FORMAT_NAME:
-            raise StoreError(f"{src}: not an ipao plan file (attribute 'format' is {fmt!r})")
-        if int(h5.attrs.get("schema_version", -1)) > PLAN_SCHEMA_VERSION:
-            raise StoreError(f"{src}: plan schema is newer than this ipao supports; upgrade ipao")
-        n_spots, identity = _spot_file_identity(spot_path)
-        stored = h5.attrs.get("spot_file_identity", "")
-        stored = stored.decode() if isinstance(stored, bytes) else str(stored)
-        if stored != identity:
-            raise StoreError(f"{src}: plan '{method}' was made for another version of "
-                             f"{spot_path} (regenerated since?); run `ipao optimize {spot_path} "
-                             f"--method {method}` again")
-        if "plan" in h5:
-            _group(h5, "plan", src)  # a dataset in its place is named as such
-        if "plan/weights" not in h5:
-            raise StoreError(f"{src}: missing dataset '/plan/weights'")
-        g = _group(h5, "plan", src)
-        weights = _dataset(h5, "plan/weights", src, 1, "float").astype(np.float64)
-        spots = _dataset(h5, "plan/spots", src, 1, "int") if "plan/spots" in h5 else None
-        arrays = ({k: _dataset(h5, f"plan/arrays/{k}", src) for k in _group(h5, "plan/arrays", src)}
-                  if "arrays" in g else {})
-        attrs = _plan_attrs(g, src, "plan")
-    return weights, spots, arrays, attrs, n_spots
-
-
-def read_plan(path: str | Path, method: str, n_spots: int | None = None) -> Plan:
-    """Read plan ``method`` of spot file ``path``: the one function every reader uses.
-
-    Looks for the sidecar file (:func:`plan_file`) first, then for a group ``/plans/<method>``
-    in the spot file itself (written by ipao before the sidecar files). Checks the weights are
-    finite, match the spot count, and vanish outside the plan's spot set.
-    """
-    src = str(path)
-    file = plan_file(path, method)
-    if file.exists():
-        weights, spots, arrays, attrs, n_table = _read_plan_file(file, path, method)
-        src = str(file)
-        n_spots = n_table if n_spots is None else n_spots
-    else:
-        with open_h5(path) as h5:
-            key = f"plans/{method}"
-            if "plans" in h5:
-                _group(h5, "plans", src)
-            if key not in h5:
-                have = list_plans(path)
-                raise StoreError(f"{src}: no plan '{method}' (stored plans: "
-                                 f"{', '.join(have) or 'none'}; run `ipao optimize {src} "
-                                 f"--method {method}`)")
-            g = _group(h5, key, src)
-            weights = _dataset(h5, key + "/weights", src, 1, "float").astype(np.float64)
-            spots = _dataset(h5, key + "/spots", src, 1, "int") if key + "/spots" in h5 else None
-            arrays = {k: _dataset(h5, f"{key}/{k}", src) for k in g
-                      if k not in ("weights", "spots") and isinstance(g.get(k), h5py.Dataset)}
-            attrs = _plan_attrs(g, src, key)
-            if n_spots is None and "spots/field" in h5:
-                n_spots = h5["spots/field"].shape[0]
-    if n_spots is not None and weights.shape != (n_spots,):
-        raise StoreError(f"{src}: plan '{method}' has {weights.size} weights, the spot table has {n_spots}")
-    if not np.all(np.isfinite(weights)):
-        raise StoreError(f"{src}: plan '{method}' has NaN/Inf weights")
-    check_plan_weights(weights, src, method)
-    spots = _check_plan_spots(src, method, weights, spots)
-    return Plan(method, weights, attrs, arrays, spots)
-
-
-def check_plan_weights(weights: np.ndarray, src: str, method: str) -> None:
-    """Plan weights must lie in [0, MAX_SPOT_WEIGHT_MU] MU (finiteness is checked by the caller)."""
-    if weights.size and (weights.min() < 0 or weights.max() > MAX_SPOT_WEIGHT_MU):
-        raise StoreError(f"{src}: plan '{method}' has weights outside [0, {MAX_SPOT_WEIGHT_MU:g}] MU "
-                         f"(min {weights.min():.4g}, max {weights.max():.4g})")
-
-
-# plan attributes whose values other stages use, and their types
-_PLAN_ATTR_KINDS = {"config_hash": "str", "budget": "str", "solver": "str", "method": "str",
-                    "objective": "float", "wall_s": "float", "iterations": "int"}
-
-
-def _plan_attrs(g: h5py.Group, src: str, key: str) -> dict[str, Any]:
-    attrs = {}
-    for k, v in _safe_attrs(g):
-        kind = _PLAN_ATTR_KINDS.get(k)
-        attrs[k] = typed_value(v, src, f"/{key}@{k}", kind, () if kind != "str" else None,
-                               finite=False) if kind else _plain_attr(v)
-    return attrs
