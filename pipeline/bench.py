@@ -211,14 +211,13 @@ def _portable(path) -> str:
 def run_bench(spot_file: str | Path, n_scenarios: int = 2, max_clarabel: int = 40,
               config_file: str | Path | None = None, progress: bool = True) -> dict:
     """Run the benchmark on one spot-data file with a stored 4DRO plan; returns the report dict."""
-    from tqdm import tqdm
-
     from .core.blas import pin_blas_threads
     from .core.config import default_experiment_path, load_experiment_config
+    from .core.progress import progress_bar as tqdm
     from .core.store import list_plans
     from .evaluate.replay import replay
     from .evaluate.runner import RunSpec, load_context
-    from .model.motion import Predictor
+    from .model.prediction import Predictor
     from .optimize.ipao import IpaoSettings, run_ipao
     from .optimize.layer import solve_layer
 

@@ -27,13 +27,12 @@ from ipao.model.motion import (
     CycleSampler,
     FieldBreathing,
     IrregularSampler,
-    LookAheadError,
-    Predictor,
     RecordedScenarios,
     nominal_scenario,
     phase_of,
     read_motion_trace,
 )
+from ipao.model.prediction import LookAheadError, Predictor
 from ipao.optimize.ipao import experiment_ipao_settings, run_ipao
 from ipao.optimize.objectives import ObjectiveSet
 from synthetic import make_spot_data

@@ -17,7 +17,8 @@ from ipao.dose.products import PhaseStack
 from ipao.evaluate.executors import PoolExecutor
 from ipao.evaluate.runner import evaluate_file
 from ipao.model.delivery import scenario_cover_ms
-from ipao.model.motion import Predictor, nominal_scenario
+from ipao.model.motion import nominal_scenario
+from ipao.model.prediction import Predictor
 from ipao.optimize.ipao import experiment_ipao_settings, run_ipao
 from ipao.optimize.objectives import ObjectiveSet
 

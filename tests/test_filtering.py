@@ -16,7 +16,8 @@ from ipao.core.config import load_experiment_config
 from ipao.core.store import read_plan, read_spot_data
 from ipao.dose.products import PhaseStack
 from ipao.model.delivery import scenario_cover_ms
-from ipao.model.motion import CycleSampler, Predictor, nominal_scenario
+from ipao.model.motion import CycleSampler, nominal_scenario
+from ipao.model.prediction import Predictor
 from ipao.optimize.common import Budget, nominal_timing, restrict_to_spots, uniform_start
 from ipao.optimize.fourdro import FILTER_EPS, STUDY_STAGES, fourdro_problem
 from ipao.optimize.ipao import IpaoSettings, run_ipao

@@ -9,7 +9,8 @@ from ipao.core.config import IpaoVariant, load_ablations, load_experiment_config
 from ipao.core.errors import IpaoError
 from ipao.dose.products import PhaseStack
 from ipao.model.delivery import layer_slices, scenario_cover_ms
-from ipao.model.motion import CycleSampler, Predictor, nominal_scenario
+from ipao.model.motion import CycleSampler, nominal_scenario
+from ipao.model.prediction import Predictor
 from ipao.optimize.ipao import (
     IpaoSettings,
     _horizon_stop,

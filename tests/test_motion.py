@@ -7,11 +7,11 @@ from ipao.core.config import BreathingModel
 from ipao.model.motion import (
     CycleSampler,
     FieldBreathing,
-    Predictor,
     lujan,
     nominal_scenario,
     phase_of,
 )
+from ipao.model.prediction import Predictor
 
 B = BreathingModel()
 
@@ -124,7 +124,7 @@ def test_unknown_predictor_is_user_error():
 
 def test_predictor_view_cannot_see_the_future():
     """A non-oracle predictor's view of the breathing raises on any question about after now."""
-    from ipao.model.motion import LookAheadError
+    from ipao.model.prediction import LookAheadError
     sc = nominal_scenario(3.7, np.array([40000.0, 40000.0]), B)
     now = 5000.0
     seen = Predictor("study", 3.7).observe(sc, 0, now, np.zeros(2))

@@ -146,7 +146,7 @@ def test_figures_1_and_2_with_spot_file(tmp_path, with_cycles):
 
 def test_prediction_cases_use_cycles_csv_and_plan_times(tmp_path):
     from ipao.core.config import load_experiment_config
-    from ipao.model.motion import Predictor
+    from ipao.model.prediction import Predictor
     from ipao.report.figures import _scenarios_from_cycles
 
     data, w, _ = _spot_file(tmp_path)

@@ -56,13 +56,12 @@ from ..core.store import SpotData, list_plans, read_plan, read_spot_data
 from ..dose.products import PhaseStack
 from ..model.motion import (
     CYCLE_COLUMNS,
-    PREDICTORS,
     BreathingScenario,
     CycleSampler,
-    Predictor,
     cycles_table,
     nominal_scenario,
 )
+from ..model.prediction import PREDICTORS, Predictor
 from ..optimize.objectives import ObjectiveSet
 from .metrics import dvh, dvh_grid, metric_columns, scenario_metrics
 
@@ -647,7 +646,7 @@ def _evaluate_locked(out_dir: Path, parts: Path, man_path: Path, manifest: dict,
     executor = executor or SerialExecutor()
     import time
 
-    from tqdm import tqdm
+    from ..core.progress import progress_bar as tqdm
     t0 = time.perf_counter()
     done_before = len(indices) - sum(len(c) for c in todo)
     bar = tqdm(total=len(indices), initial=done_before, disable=not progress, unit="scen",

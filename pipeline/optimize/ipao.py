@@ -26,7 +26,8 @@ from ..model.delivery import (
     spot_start_times,
     transition_ms,
 )
-from ..model.motion import N_PHASES, BreathingScenario, FieldBreathing, Predictor
+from ..model.motion import N_PHASES, BreathingScenario, FieldBreathing
+from ..model.prediction import Predictor
 from .layer import solve_layer
 
 HORIZONS = ("layer", "two-layers", "field")

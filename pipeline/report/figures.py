@@ -43,12 +43,11 @@ from ..model.motion import (  # noqa: E402
     BreathingScenario,
     CycleSampler,
     FieldBreathing,
-    Predictor,
-    current_angle,
     nominal_scenario,
     phase_of,
     scenarios_from_cycles,
 )
+from ..model.prediction import Predictor, current_angle  # noqa: E402
 from .tables import COLORS, LABELS, METHOD_ORDER, method_label  # noqa: E402
 
 DPI = 200
