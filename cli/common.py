@@ -6,6 +6,7 @@ import functools
 import logging
 import os
 import sys
+import warnings
 from collections.abc import Callable
 
 import typer
@@ -28,6 +29,13 @@ class _WarningLine(logging.Handler):
         typer.echo(f"warning: {record.getMessage()}", err=True)
 
 
+def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:
+    """A Python warning (e.g. the report skipping an unreadable file) as one ``warning: ...``
+    line, without the source path and line that ``warnings`` would add."""
+    text = str(message).strip().splitlines()
+    typer.echo(f"warning: {text[0] if text else category.__name__}", err=True)
+
+
 def _log_to_stderr() -> None:
     log = logging.getLogger("ipao")
     if not any(isinstance(h, _WarningLine) for h in log.handlers):
@@ -43,7 +51,9 @@ def user_errors(fn: Callable) -> Callable:
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
         _log_to_stderr()
         try:
-            return fn(*args, **kwargs)
+            with warnings.catch_warnings():
+                warnings.showwarning = _warning_line
+                return fn(*args, **kwargs)
         except IpaoError as exc:
             fail(str(exc))
         except PermissionError as exc:

@@ -71,18 +71,18 @@ def optimize(
                                  help="Store the 4DRO plan under this name (with --method 4dro), "
                                       "e.g. 4dro-converge for the IPAO start-plan ablation."),
 ) -> None:
-    """Optimize 4DRO, IPO and IPRO plans and store them in the spot-data file.
+    """Optimize 4DRO, IPO and IPRO plans and store them beside the spot-data file.
+
+    Each plan goes to <file stem>.plans/<method>.h5; the spot-data file is only read.
 
     IPO and IPRO start from the 4DRO weights (a stored 4DRO plan with the same configuration
     and budget is reused, else 4DRO runs first).
     """
-    from ipao.core.atomic import check_output_path
     from ipao.core.config import load_experiment_config
     from ipao.optimize.run import optimize_file, parse_methods
 
     methods = parse_methods(method)  # validate before reading anything
-    # the plans are written into the file itself: refuse a directory or a read-only file now
-    check_output_path(path, inputs=[config], what="spot-data file")
+    # optimize_file checks the plan files (<stem>.plans/<method>.h5) before any work
     cfg = load_experiment_config(config)
     summary = optimize_file(path, methods, budget, cfg, progress=progress, fourdro_name=store_as)
     typer.echo(format_summary(summary))

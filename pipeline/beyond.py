@@ -21,7 +21,7 @@ from pathlib import Path
 
 from .core.config import data_file, load_experiment_config, output_data_dir
 from .core.provenance import source_fingerprint
-from .reproduce import Stage, run_stages
+from .reproduce import Stage, plan_files, run_stages
 
 
 def plan_beyond_stages(phantoms: list[str], n_scenarios: int, workers: int, data: Path,
@@ -40,7 +40,9 @@ def plan_beyond_stages(phantoms: list[str], n_scenarios: int, workers: int, data
                     "--workers", str(workers), "--out", str(out), "--force", "--config", str(exp)]
             if m.ipao_clock != "nominal":
                 argv += ["--ipao-timing", m.ipao_clock]
-            stages.append(Stage(f"beyond {ph} ({m.name})", "evaluate", argv, [h5, exp], [out]))
+            # the plans are inputs: a re-optimized plan re-runs the stage
+            stages.append(Stage(f"beyond {ph} ({m.name})", "evaluate", argv,
+                                [h5, exp, *plan_files(h5)], [out]))
     return stages
 
 

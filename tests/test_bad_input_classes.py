@@ -142,6 +142,9 @@ def test_output_paths(good, tmp_path):
     ro_h5 = tmp_path / "ro.h5"
     shutil.copyfile(good, ro_h5)
     ro_h5.chmod(0o444)
+    # optimize only reads the spot file: what it must not write into is a read-only plans folder
+    (tmp_path / "ro.plans").mkdir()
+    (tmp_path / "ro.plans").chmod(0o555)
     a_file = tmp_path / "afile"
     a_file.write_text("x")
     ev_in_out = tmp_path / "evout"
@@ -174,7 +177,7 @@ def test_output_paths(good, tmp_path):
         ("report output is a directory", ["report", tmp_path / "res_dir_metrics"], "is a directory", []),
         ("name longer than 255 bytes", [*sc, "-p", "tiny", "-o", tmp_path / ("y" * 256 + ".csv")], "longer than 255", []),
         ("read-only output", [*sc, "-p", "tiny", "-o", ro], "read-only", [ro]),
-        ("optimize read-only spot file", ["optimize", ro_h5, "-m", "4dro"], "read-only", [ro_h5]),
+        ("optimize into a read-only plans folder", ["optimize", ro_h5, "-m", "4dro"], "ro.plans: output directory is read-only", [ro_h5]),
         ("optimize a directory", ["optimize", a_dir], "is a directory", []),
         ("output below a file", [*sc, "-p", "tiny", "-o", a_file / "x.csv"], "cannot create output directory", [a_file]),
         ("generate --figures is a file", ["generate", "-p", "tiny", "--out", tmp_path / "gen", "--figures", a_file],

@@ -250,7 +250,8 @@ def test_ablations_all_means_every_variant_this_run_does_not_run_already():
 
 def test_the_stages_see_the_sidecar_plans():
     """optimize writes the plan files, not the spot file: they are its outputs (a deleted plan
-    re-runs it) and inputs of every stage that evaluates plans (a new plan re-runs those)."""
+    re-runs it) and inputs of every stage that evaluates plans, make beyond's too (a new plan
+    re-runs those). Before, the spot file stood for both, and no longer changes."""
     from pathlib import Path
 
     from ipao.core.store import plan_file
@@ -269,6 +270,9 @@ def test_the_stages_see_the_sidecar_plans():
     var = [plan_file(d / "P101-filtering-off.h5", m) for m in ("4dro", "ipo", "ipro")]
     assert st["optimize P101-filtering-off"].outputs == var
     assert set(var) <= set(st["ablation P101-filtering-off"].inputs)
+    from ipao.beyond import plan_beyond_stages
+    for s in plan_beyond_stages(["P101"], 20, 1, d, Path("r")):
+        assert set(plans) <= set(s.inputs), s.name
 
 
 def test_make_reproduce_runs_no_predictor_ablation_and_make_ablations_both():

@@ -3,7 +3,8 @@
 Every file ipao writes goes through :func:`atomic_path`, which first passes the target through
 :func:`check_output_path`, the one output-path guard of the project: the target must not be a
 directory or one of the command's inputs, its name must fit the file system, a read-only file
-is not replaced, and a symbolic link is followed so that the real file gets the new content
+is not replaced and a read-only directory not written into (read-only by its mode bits too, which
+root's writes would otherwise ignore), and a symbolic link is followed so that the real file gets the new content
 (the link stays a link). The temporary name is short and recognisable (``.<name>.XXXXXXXX.tmp``,
 the name cut so the whole stays within 255 bytes), and the writer holds an advisory lock on it
 while it writes, so that a leftover of a killed writer (no lock any more) can be told from the
@@ -126,8 +127,9 @@ def check_output_path(path: str | Path, inputs: Iterable[str | Path | None] = ()
         parent = parent.parent  # the nearest ancestor that exists will hold the new directories
     if not parent.is_dir():
         raise IpaoError(f"{target.parent}: cannot create output directory ({parent} is a file)")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise IpaoError(f"{parent}: output directory is not writable")
+    # a directory whose mode has no write bit says "keep" even to root, who passes os.access
+    if not os.access(parent, os.W_OK | os.X_OK) or not parent.stat().st_mode & 0o222:
+        raise IpaoError(f"{parent}: output directory is read-only; not writing into it")
     if target.exists():
         if not target.is_file():
             raise IpaoError(f"{path}: {what} exists and is not a regular file")

@@ -20,7 +20,15 @@ import numpy as np
 from ..core.config import ExperimentConfig, config_hash
 from ..core.errors import IpaoError, StoreError
 from ..core.provenance import provenance
-from ..core.store import Plan, SpotData, read_plan, read_spot_data, write_plan
+from ..core.store import (
+    Plan,
+    SpotData,
+    check_plans_dir,
+    plan_file,
+    read_plan,
+    read_spot_data,
+    write_plan,
+)
 from ..dose.generate import d2_gy
 from ..dose.products import PhaseStack
 from .common import (
@@ -58,6 +66,21 @@ def parse_methods(text: str | Iterable[str]) -> list[str]:
         else:
             raise IpaoError(f"unknown method '{t}' (known: {'|'.join(METHODS)}|all)")
     return [m for m in METHODS if m in out]
+
+
+def check_plan_outputs(path: str | Path, methods: Iterable[str], fourdro_name: str = "4dro",
+                       inputs: Iterable[str | Path | None] = ()) -> list[Path]:
+    """The plan files that optimizing ``methods`` of spot file ``path`` writes, checked before any
+    work: the spot file is only read (it may be read-only); the plans go to its sidecar
+    directory, which must be a writable directory (or creatable) and whose plan files must be
+    replaceable (:func:`ipao.core.atomic.check_output_path`). Raises :class:`IpaoError`."""
+    from ..core.atomic import check_output_path
+    path = Path(path)
+    check_plans_dir(path)
+    files = [plan_file(path, fourdro_name if m == "4dro" else m) for m in methods]
+    for f in files:
+        check_output_path(f, inputs=[path, *inputs], what="plan file")
+    return files
 
 
 def check_weights(x: np.ndarray, cfg: ExperimentConfig, method: str,
@@ -129,8 +152,8 @@ def plan_objectives(data: SpotData, cfg: ExperimentConfig, plans: dict[str, np.n
 def _bar(progress: bool, total: int, desc: str):
     if not progress:
         return None
-    from tqdm import tqdm
-    return tqdm(total=total, desc=desc, unit="it", leave=False)
+    from ..core.progress import progress_bar
+    return progress_bar(total=total, desc=desc, unit="it", leave=False)
 
 
 def _base_attrs(method: str, cfg: ExperimentConfig, budget: Budget, wall_s: float,
@@ -162,7 +185,8 @@ def optimize_file(path: str | Path, methods: str | Iterable[str] = "all",
                   budget: str = "default", experiment_cfg: ExperimentConfig | None = None,
                   progress: bool = True, reuse_fourdro: bool = True,
                   fourdro_name: str = "4dro") -> dict:
-    """Optimize the plans ``methods`` of spot-data file ``path`` and store them in it.
+    """Optimize the plans ``methods`` of spot-data file ``path`` and store them beside it
+    (``<stem>.plans/<method>.h5``; the spot file itself is only read).
 
     Parameters
     ----------
@@ -189,6 +213,7 @@ def optimize_file(path: str | Path, methods: str | Iterable[str] = "all",
         raise IpaoError(f"plan name '{fourdro_name}': letters, digits, '-' and '_' only")
     bud = Budget.from_config(budget, cfg)
     path = Path(path)
+    check_plan_outputs(path, wanted, fourdro_name)  # refused now, not after minutes of work
     data = read_spot_data(path)
     stack = PhaseStack(data.dose_influence)
     # share the stack's memory instead of holding the matrices twice

@@ -62,6 +62,17 @@ def plans_dir(path: str | Path) -> Path:
     return path.with_name(path.stem + ".plans")
 
 
+def check_plans_dir(path: str | Path) -> Path:
+    """:func:`plans_dir` of ``path``, refused with a one-line :class:`StoreError` (saying what
+    to do) when something other than a directory has its name: the plans would otherwise just
+    seem missing, and ``ipao optimize`` could not store any."""
+    d = plans_dir(path)
+    if d.exists() and not d.is_dir() or d.is_symlink() and not d.exists():
+        raise StoreError(f"{d}: is not a directory, but ipao keeps the plans of {Path(path).name} "
+                         f"there ({d.name}/<method>.h5); move that file away")
+    return d
+
+
 def plan_file(path: str | Path, method: str) -> Path:
     """The file of plan ``method`` of spot file ``path``: ``<dir>/<stem>.plans/<method>.h5``."""
     return plans_dir(path) / f"{method}.h5"
@@ -144,7 +155,7 @@ def list_plans(path: str | Path) -> list[str]:
     """Methods with a stored plan for spot file ``path`` (sidecar files and legacy groups)."""
     with open_h5(path) as h5:
         legacy = set(_group(h5, "plans", str(path))) if "plans" in h5 else set()
-    d = plans_dir(path)
+    d = check_plans_dir(path)
     side = {p.stem for p in d.glob("*.h5")} if d.is_dir() else set()
     return sorted(legacy | side)
 
@@ -190,7 +201,7 @@ def read_plan(path: str | Path, method: str, n_spots: int | None = None) -> Plan
     finite, match the spot count, and vanish outside the plan's spot set.
     """
     src = str(path)
-    file = plan_file(path, method)
+    file = check_plans_dir(path) / f"{method}.h5"
     if file.exists():
         weights, spots, arrays, attrs, n_table = _read_plan_file(file, path, method)
         src = str(file)
