@@ -48,7 +48,7 @@ from ..model.motion import (  # noqa: E402
     scenarios_from_cycles,
 )
 from ..model.prediction import Predictor, current_angle  # noqa: E402
-from .tables import COLORS, LABELS, METHOD_ORDER, method_label  # noqa: E402
+from .methods import COLORS, LABELS, METHOD_ORDER, method_label  # noqa: E402
 
 DPI = 200
 WIDTH_IN = 7.0

@@ -17,23 +17,12 @@ from ..core.atomic import write_frame_atomic
 from ..core.config import MAX_SCENARIOS
 from ..core.errors import IpaoError
 from ..evaluate.metrics import metric_columns
+from .methods import METHOD_ORDER, method_label
 
-METHOD_ORDER = ["4dro", "ipo", "ipro", "ipao", "ipao-oracle", "ipao-adaptive-period"]
-LABELS = {"4dro": "4DRO", "ipo": "IPO", "ipro": "IPRO", "ipao": "IPAO",
-          "ipao-oracle": "IPAO (oracle)", "ipao-adaptive-period": "IPAO (adaptive period)"}
-COLORS = {"4dro": "#4c72b0", "ipo": "#dd8452", "ipro": "#55a868", "ipao": "#c44e52",
-          "ipao-oracle": "#8172b3", "ipao-adaptive-period": "#937860"}
 PERCENTILES = (5, 25, 50, 75, 95)
 BOOTSTRAP_SEED = 20240503
 BOOTSTRAP_N = 2000
 MAX_RESULT_VALUE = 1.0e6  # Gy or s: no dose or delivery time comes near; keeps % finite
-
-
-def method_label(method: str, predictor: str) -> str:
-    """Row label: IPAO runs with a non-study predictor get the predictor appended."""
-    if method == "ipao" and predictor and predictor != "study":
-        return f"ipao-{predictor}"
-    return method
 
 
 def load_results(results_dir: str | Path) -> pd.DataFrame:
