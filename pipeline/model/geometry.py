@@ -68,3 +68,13 @@ def beam_lateral_axes(gantry_deg: float) -> tuple[np.ndarray, np.ndarray]:
     """Beam's-eye-view axes ``(u, w)``: spot coordinate y (fast scan) along u, z along w."""
     th = np.deg2rad(gantry_deg)
     return np.array([np.cos(th), -np.sin(th), 0.0]), np.array([0.0, 0.0, 1.0])
+
+
+def box_indices(grid: Grid, centre: np.ndarray, reach_cm: float) -> np.ndarray:
+    """Flat grid indices of the voxels within a cube of half-width ``reach_cm`` about centre."""
+    h = grid.voxel_size_cm
+    o = np.asarray(grid.origin_cm)
+    lo = np.clip(np.floor((centre - reach_cm - o) / h).astype(int), 0, grid.shape)
+    hi = np.clip(np.ceil((centre + reach_cm - o) / h).astype(int) + 1, 0, grid.shape)
+    ijk = np.meshgrid(*[np.arange(lo[d], hi[d]) for d in range(3)], indexing="ij")
+    return np.ravel_multi_index([g.ravel() for g in ijk], grid.shape)
