@@ -28,8 +28,17 @@ app = typer.Typer(
 
 
 
+def _version(value: bool) -> None:
+    if value:
+        from ipao.core.provenance import version_line
+        typer.echo(version_line())
+        raise typer.Exit()
+
+
 @app.callback()
 def _root(
+    version: bool = typer.Option(False, "--version", is_eager=True, callback=_version,
+                                 help="Print the version and the source hash results record."),
     data: Path = typer.Option(
         None, "--data", envvar="IPAO_DATA",
         help="Your data directory: configuration files found there (experiment.toml, "

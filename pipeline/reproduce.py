@@ -118,12 +118,12 @@ def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, resu
             stages.append(Stage(f"optimize {ph}", "optimize",
                                 ["optimize", str(h5), "--method", "all", *budget, "--config",
                                  str(exp), "--no-progress"],
-                                [h5, exp], _plan_files(h5)))
+                                [h5, exp], plan_files(h5)))
             stages.append(Stage(f"evaluate {ph} (study)", "evaluate",
                                 ["evaluate", str(h5), "--methods", "4dro,ipo,ipro,ipao",
                                  "--predictor", "study", "--workers", str(workers), "--out",
                                  str(results / ph), "--force", *scen],
-                                [h5, exp, *_plan_files(h5)], [results / ph]))
+                                [h5, exp, *plan_files(h5)], [results / ph]))
         # the configured 500 scenarios (20 with --quick), as the study's own evaluate
         stages.extend(_ablation_stages(ph, h5, exp, workers, results,
                                        list(predictor_ablations), 20 if quick else None))
@@ -139,7 +139,7 @@ def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, resu
     return stages
 
 
-def _plan_files(h5: Path, methods: tuple[str, ...] = ("4dro", "ipo", "ipro")) -> list[Path]:
+def plan_files(h5: Path, methods: tuple[str, ...] = ("4dro", "ipo", "ipro")) -> list[Path]:
     """The sidecar plan files of spot file ``h5``: what an optimize stage writes (the spot file
     itself is only read) and what the stages that evaluate plans read."""
     from .core.store import plan_file
@@ -160,7 +160,7 @@ def _ablation_stages(ph: str, h5: Path, exp: Path, workers: int, results: Path, 
         stages.append(Stage(f"optimize {ph} (4dro converged)", "optimize",
                             ["optimize", str(h5), "--method", "4dro", "--budget", "converge",
                              "--store-as", "4dro-converge", "--config", str(exp), "--no-progress"],
-                            [h5, exp], _plan_files(h5, ("4dro-converge",))))
+                            [h5, exp], plan_files(h5, ("4dro-converge",))))
     for name in names:
         if name == "study":
             continue
@@ -168,7 +168,7 @@ def _ablation_stages(ph: str, h5: Path, exp: Path, workers: int, results: Path, 
                             ["evaluate", str(h5), "--ablation", name,
                              *([] if n_scenarios is None else ["--scenarios", str(n_scenarios)]),
                              "--workers", str(workers), "--out", str(out), "--force"],
-                            [h5, exp, abl, *_plan_files(h5, tuple(dict.fromkeys(
+                            [h5, exp, abl, *plan_files(h5, tuple(dict.fromkeys(
                                 ("4dro", "ipo", "ipro", variants[name].start_plan))))],
                             [out]))
     return stages
@@ -203,12 +203,12 @@ def _data_ablation_stages(ph: str, h5: Path, exp: Path, workers: int, data: Path
         stages.append(Stage(f"optimize {folder}", "optimize",
                             ["optimize", str(target), "--method", "all", "--budget", "study",
                              "--config", str(cfg_in), "--no-progress"], [target, cfg_in],
-                            _plan_files(target)))
+                            plan_files(target)))
         stages.append(Stage(f"ablation {folder}", "evaluate",
                             ["evaluate", str(target), "--methods", "ipro,ipao", "--predictor",
                              "study", "--scenarios", str(n_scenarios), "--config", str(cfg_in),
                              "--workers", str(workers), "--out", str(out), "--force"],
-                            [target, cfg_in, *_plan_files(target)], [out]))
+                            [target, cfg_in, *plan_files(target)], [out]))
     return stages
 
 
@@ -349,6 +349,8 @@ def run_stage(cmd: list[str], label: str, stage_expected: float | None, rest_exp
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
     if tty:
         return subprocess.call(cmd, env=env)
+    # the stage's bars, off a terminal, write a line per refresh: often, for a fresh ETA here
+    env.setdefault("IPAO_PROGRESS_EVERY_S", "2")
     proc = subprocess.Popen(cmd, env=env, stderr=subprocess.PIPE)
     relay = _Relay(proc.stderr)
     t0 = time.perf_counter()

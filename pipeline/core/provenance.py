@@ -79,6 +79,12 @@ def git_commit() -> str:
         return "unknown"
 
 
+def version_line() -> str:
+    """``ipao --version``: the version, the source hash and the git commit, as results record
+    them (``source_hash`` in plan files and run records, ``ipao=``/``git=`` in CSV headers)."""
+    return f"ipao {ipao_version()} source_hash={source_fingerprint()} git={git_commit()}"
+
+
 def provenance(**extra: Any) -> dict[str, Any]:
     """Provenance attributes: version, source hash, git commit, UTC timestamp, plus ``extra``."""
     out = {"ipao_version": ipao_version(), "source_hash": source_fingerprint(),

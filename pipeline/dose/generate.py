@@ -248,8 +248,7 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
     -------
     (path, report)
     """
-    from tqdm.auto import tqdm
-
+    from ..core.progress import progress_bar as tqdm
     from ..core.provenance import provenance
     from ..core.store import SpotData, write_spot_data
     from ..dose import load_default_beam_model, rsp_from_density
