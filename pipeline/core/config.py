@@ -11,6 +11,10 @@ Two kinds of file live in ``data/``:
 Every value is checked on load. An unknown key, a missing required key, a wrong type or an
 out-of-range value raises :class:`ipao.errors.ConfigError` whose one-line message names the file,
 the dotted key and the allowed range.
+
+Size: one schema: the dataclass of every TOML table beside the builder that reads and checks
+them (``check``, ``build``, ``read_toml``), so that each key's type, range and meaning is in one
+file; the builder becomes its own room when a second file format needs it.
 """
 
 from __future__ import annotations

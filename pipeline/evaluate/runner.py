@@ -20,6 +20,10 @@ Beyond the study (docs/method.md §3.7, §5.1): ``motion`` (``irregular``, ``rec
 then carry the models in their name (:attr:`RunSpec.run_tag`), the manifest and the CSV
 headers record their parameters, and ``irregular`` writes its cycles (with pauses and drift)
 to ``cycles-irregular.csv``. The defaults (``study``, ``nominal``) are the study, bit for bit.
+
+Size: the stage's worker side (:func:`load_context`, :func:`evaluate_chunk`) and driver side
+(chunks, checkpoints, manifest, lock, merge) share :class:`RunSpec` and the chunk format; they
+split along the two ``----`` sections when either grows.
 """
 
 from __future__ import annotations

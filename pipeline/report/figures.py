@@ -13,6 +13,10 @@ Doses are plotted in % of the prescription. Box plots: box = 25th-75th percentil
 whiskers = 5th-95th percentile, white diamond = mean, cross = nominal scenario; sampled scenarios
 only (scenario >= 0). Every ``plot_*`` function can be called alone; it returns the path written,
 or ``None`` when its inputs are absent.
+
+Size: the five figures, one section each, share one style, the plan and scenario loaders and
+the legend helpers; a split would put figures 1-2 (breathing, prediction) and 3-5 (DVH bands,
+box plots) in two rooms and those helpers in a third.
 """
 
 from __future__ import annotations
