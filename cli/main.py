@@ -6,6 +6,8 @@
     ipao optimize    4DRO, IPO, IPRO plans -> <file stem>.plans/<method>.h5 beside the file
     ipao evaluate    replay breathing scenarios (and run IPAO) -> results/<phantom>/
     ipao report      tables and figures -> results/
+    ipao export-dicom  a phantom as a DICOM 4DCT + RT Structure Set
+    ipao import      a DICOM 4DCT + RT Structure Set -> <name>.h5 (as generate)
 """
 
 from __future__ import annotations
@@ -62,6 +64,8 @@ COMMANDS = [
     ("evaluate", "evaluate", "evaluate"),
     ("report", "report", "report"),
     ("bench", "bench", "bench"),
+    ("export-dicom", "export_dicom", "export_dicom"),
+    ("import", "import_dicom", "import_dicom"),
 ]
 
 for _name, _module, _func in COMMANDS:

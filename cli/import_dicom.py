@@ -1,0 +1,46 @@
+"""``ipao import``: a DICOM 4DCT + RT Structure Set -> spot data (as ``ipao generate`` for a phantom)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from ipao.cli.common import user_errors
+
+
+@user_errors
+def import_dicom(
+    dicom: Path = typer.Argument(..., help="Folder with the 10 phase CT series and one RT Structure Set."),
+    patient: Path = typer.Option(
+        ..., "--patient", "-p",
+        help="Patient TOML: name, [patient] mean_period_s and sd_period_s, [plan] (a phantom TOML serves)."),
+    config: Path = typer.Option(
+        None, "--config", "-c",
+        help="Import TOML: [roi_names] synonyms, [phases], [grid], [registration] "
+             "(default: dicom_import.toml of --data, else the packaged one)."),
+    calibration: Path = typer.Option(
+        None, "--calibration", help="HU calibration TOML (default: the packaged hu_calibration.toml)."),
+    out: Path = typer.Option(None, "--out", "-o",
+                             help="Directory for <name>.h5 (default: --data, else ./data)."),
+    beam_model: Path = typer.Option(None, "--beam-model", help="Beam-model TOML (default: the packaged one)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Only the final report."),
+) -> None:
+    """Import a patient's 4DCT: check the DICOM, map the ROIs, register the reference phase to
+    every phase, build the plan geometry and the 10 dose matrices, write <name>.h5 (layout:
+    docs/data-format.md). Bad input is refused in one line and nothing is written."""
+    from ipao.core.config import output_data_dir
+    from ipao.core.errors import IpaoError
+    from ipao.dose.dicom_import import import_dicom as run
+
+    out = out if out is not None else output_data_dir()
+    if out.exists() and not out.is_dir():
+        raise IpaoError(f"{out}: --out must be a directory")
+    bm = None
+    if beam_model is not None:
+        from ipao.dose import BeamModel
+        bm = BeamModel.from_toml(beam_model)
+    progress = None if quiet else (lambda line: typer.echo(line))
+    _, report = run(dicom, patient, out, import_toml=config, calibration=calibration,
+                    beam_model=bm, progress=progress)
+    typer.echo(report.format_report())

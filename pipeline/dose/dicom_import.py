@@ -1,0 +1,305 @@
+"""The ``ipao import`` stage: DICOM 4DCT + RT Structure Set + plan TOML -> spot data on disk.
+
+1. :func:`ipao.model.dicom_read.read_4dct` reads and checks the 10 phase series and the
+   structure set (one-line errors, nothing written);
+2. :func:`ipao.model.dicom_anatomy.build_imported_patient` maps and fills the ROIs, reads the
+   CT numbers through the HU calibration and registers the reference phase to every phase
+   (the pull maps);
+3. the plan geometry (fields, spot grid, energy layers) and the dose matrices are built as for
+   a phantom (:func:`ipao.dose.plan_geometry.build_plan_geometry`,
+   :func:`ipao.dose.generate.phase_matrix`), the rows being the reference-phase voxels of the
+   ROIs, each phase's dose pulled back through its registration;
+4. :func:`ipao.core.store.write_spot_data` writes the file atomically, with provenance: the
+   Study, Series and SOP Instance UIDs, a SHA-256 per series and of the structure set, the
+   calibration, the registration's parameters and quality, and no patient name or id.
+
+The patient TOML has the layout of ``data/phantoms/*.toml`` (a phantom file serves as is):
+``name`` (the output's stem), ``[patient]`` with ``mean_period_s`` and ``sd_period_s`` (the
+breathing statistics; ``motion_cm`` and ``ctv_volume_cm3``, when given, are shown beside the
+measured numbers) and ``[plan]`` (:class:`ipao.dose.plan_geometry.PlanConfig`); an
+``[anatomy]`` table is ignored.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..core.config import (
+    MIN_PERIOD_S,
+    build,
+    check,
+    check_phantom_name,
+    config_hash,
+    data_file,
+    read_toml,
+)
+from ..core.errors import ConfigError
+from ..model.dicom_anatomy import (
+    MAPPED_ROIS,
+    GridConfig,
+    ImportedPatient,
+    build_imported_patient,
+    map_rois,
+)
+from ..model.registration import RegistrationConfig
+from .plan_geometry import PlanConfig
+
+DEFAULT_IMPORT_CONFIG = "dicom_import.toml"
+N_PHASES = 10
+
+
+@dataclass(frozen=True)
+class Breathing:
+    """``[patient]`` of the patient TOML: breathing statistics (and optional table values)."""
+
+    mean_period_s: float = field(metadata=check(0.0, 60.0, lo_open=True))
+    sd_period_s: float = field(metadata=check(0.0, 60.0))
+    motion_cm: float = field(default=0.0, metadata=check(0.0, 10.0))
+    ctv_volume_cm3: float = field(default=0.0, metadata=check(0.0, 5000.0))
+    target_spots: int = field(default=0, metadata=check(0, 10**6))
+
+    def validate(self) -> str | None:
+        if self.mean_period_s - 2.0 * self.sd_period_s < MIN_PERIOD_S:
+            return f"sd_period_s: mean_period_s - 2*sd_period_s must be >= {MIN_PERIOD_S} s"
+        return None
+
+
+@dataclass
+class ImportSettings:
+    name: str
+    breathing: Breathing
+    plan: PlanConfig
+    grid: GridConfig
+    registration: RegistrationConfig
+    synonyms: dict[str, list[str]]
+    phases: dict[str, int]
+    sources: list[str]
+
+
+def load_import_settings(patient_toml: str | Path, import_toml: str | Path | None = None
+                         ) -> ImportSettings:
+    """The patient TOML and the import TOML (default ``dicom_import.toml``; a user's file
+    replaces the default's keys table by table), validated with one-line errors."""
+    p = Path(patient_toml)
+    table = read_toml(p)
+    src = str(p)
+    for key in table:
+        if key not in ("name", "patient", "anatomy", "plan"):
+            raise ConfigError(f"{src}: unknown key '{key}' (allowed: anatomy, name, patient, plan)")
+    if not isinstance(table.get("name"), str):
+        raise ConfigError(f"{src}: missing required key 'name' (a string)")
+    name = check_phantom_name(table["name"], f"{src}: name")
+    if not isinstance(table.get("patient"), dict):
+        raise ConfigError(f"{src}: missing required table 'patient' (mean_period_s, sd_period_s)")
+    breathing = build(Breathing, table["patient"], src, "patient.")
+    if not isinstance(table.get("plan", {}), dict):
+        raise ConfigError(f"{src}: plan: expected a table")
+    plan = build(PlanConfig, table.get("plan", {}), src, "plan.")
+
+    default = data_file(DEFAULT_IMPORT_CONFIG)
+    merged = read_toml(default)
+    sources = [src, str(default)]
+    if import_toml is not None:
+        user = read_toml(import_toml)
+        usrc = str(import_toml)
+        for key, value in user.items():
+            if key not in ("grid", "roi_names", "phases", "registration"):
+                raise ConfigError(f"{usrc}: unknown table '{key}' (allowed: grid, phases, "
+                                  "registration, roi_names)")
+            if not isinstance(value, dict):
+                raise ConfigError(f"{usrc}: {key}: expected a table")
+            merged.setdefault(key, {}).update(value)
+        sources.append(usrc)
+    isrc = str(import_toml or default)
+    grid = build(GridConfig, merged.get("grid", {}), isrc, "grid.")
+    reg = build(RegistrationConfig, merged.get("registration", {}), isrc, "registration.")
+    synonyms = {}
+    for roi, names in merged.get("roi_names", {}).items():
+        if roi not in MAPPED_ROIS:
+            raise ConfigError(f"{isrc}: roi_names: unknown ipao ROI '{roi}' (allowed: "
+                              f"{', '.join(MAPPED_ROIS)})")
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            raise ConfigError(f"{isrc}: roi_names.{roi}: expected an array of strings")
+        synonyms[roi] = names
+    phases = {}
+    for key, value in merged.get("phases", {}).items():
+        if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value < N_PHASES:
+            raise ConfigError(f"{isrc}: phases.'{key}': expected a phase 0..9")
+        phases[key] = value
+    return ImportSettings(name=name, breathing=breathing, plan=plan, grid=grid,
+                          registration=reg, synonyms=synonyms, phases=phases, sources=sources)
+
+
+@dataclass
+class ImportReport:
+    name: str
+    path: Path | None = None
+    grid_shape: tuple = ()
+    voxel_size_cm: float = 0.0
+    roi_volumes_cm3: dict = field(default_factory=dict)
+    roi_sources: dict = field(default_factory=dict)
+    tumour_lung: str = ""
+    itv_source: str = ""
+    quality: list = field(default_factory=list)
+    motion_cm: float = 0.0
+    table_motion_cm: float = 0.0
+    n_rows: int = 0
+    n_spots: int = 0
+    n_layers: int = 0
+    field_angles_deg: tuple = ()
+    seconds: dict = field(default_factory=dict)
+    file_bytes: int = 0
+    patient: ImportedPatient | None = None   # the anatomy and registration, for tests
+
+    def format_report(self) -> str:
+        shape = "x".join(map(str, self.grid_shape))
+        lines = [f"patient {self.name}: grid {shape} of {10 * self.voxel_size_cm:g} mm, "
+                 f"{self.n_rows} voxel rows, {self.n_spots} spots in {self.n_layers} energy "
+                 f"layers, fields {list(self.field_angles_deg)} deg"]
+        for roi, v in self.roi_volumes_cm3.items():
+            src = self.roi_sources.get(roi, "derived")
+            lines.append(f"  {roi:<14} {v:10.2f} cm3  ({src})")
+        lines.append(f"  tumour lung: {self.tumour_lung}; ITV from the {self.itv_source}")
+        motion = f"  motion (ITV, phase 5 -> 0): {self.motion_cm:.3f} cm measured"
+        if self.table_motion_cm:
+            motion += f" (patient table {self.table_motion_cm:.3f} cm)"
+        lines.append(motion)
+        lines.extend(f"  registration {q.line()}" for q in self.quality if q.phase is not None)
+        if self.path is not None:
+            lines.append(f"  wrote {self.path} ({self.file_bytes / 1e6:.1f} MB) in "
+                         + ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items()))
+        return "\n".join(lines)
+
+
+def import_dose_rows(patient: ImportedPatient) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """Flat voxel indices of the matrix rows (union of the required ROIs and the tumour's
+    lung) and each ROI's row indices (the ITV too when it lies within the rows)."""
+    from ..core.store import REQUIRED_ROIS
+
+    masks = patient.masks
+    names = (*REQUIRED_ROIS, patient.tumour_lung)
+    union = np.zeros(patient.grid.shape, bool)
+    for n in names:
+        union |= masks[n]
+    voxel_index = np.flatnonzero(union.ravel()).astype(np.int64)
+    rois = {}
+    for n in (*names, "ITV"):
+        flat = np.flatnonzero(masks[n].ravel())
+        rows = np.searchsorted(voxel_index, flat)
+        if n == "ITV" and not np.all(voxel_index[np.minimum(rows, len(voxel_index) - 1)] == flat):
+            continue
+        rois[n] = rows.astype(np.int64)
+    return voxel_index, rois
+
+
+def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str | Path,
+                 import_toml: str | Path | None = None, calibration: str | Path | None = None,
+                 beam_model=None, progress=None) -> tuple[Path, ImportReport]:
+    """Read, register, plan and compute; write ``<out_dir>/<name>.h5`` (see the module
+    docstring). ``progress``: called with a line of text as the stages advance."""
+    from ..core.atomic import check_output_path
+    from ..core.provenance import provenance
+    from ..core.store import SpotData, write_spot_data
+    from ..model.dicom_read import read_4dct
+    from ..model.hu_calibration import load_calibration
+    from .beam_model import load_default_beam_model
+    from .generate import phase_matrix
+    from .influence import DEFAULT_REL_CUTOFF
+    from .plan_geometry import build_plan_geometry
+
+    say = progress or (lambda _line: None)
+    t0 = time.perf_counter()
+    settings = load_import_settings(patient_toml, import_toml)
+    cal = load_calibration(calibration)
+    bm = beam_model if beam_model is not None else load_default_beam_model()
+    out = Path(out_dir) / f"{settings.name}.h5"
+    check_output_path(out, inputs=[patient_toml, import_toml, calibration], what="spot-data file")
+    ct = read_4dct(dicom_dir, settings.phases)
+    t_read = time.perf_counter()
+    say(f"read 10 phases of {'x'.join(map(str, ct.shape))} voxels and "
+        f"{len(ct.structure_set.rois)} ROIs; registering")
+    patient = build_imported_patient(settings.name, ct, cal, settings.synonyms, settings.grid,
+                                     settings.registration,
+                                     progress=lambda q: say(f"  registration {q.line()}"))
+    t_reg = time.perf_counter()
+    rsp = patient.rsps
+    plan = build_plan_geometry(patient, settings.plan, rsp_phases=rsp, beam_model=bm)
+    voxel_index, rois = import_dose_rows(patient)
+    report = ImportReport(name=settings.name, grid_shape=patient.grid.shape,
+                          voxel_size_cm=patient.grid.voxel_size_cm,
+                          tumour_lung=patient.tumour_lung, itv_source=patient.itv_source,
+                          quality=patient.quality, motion_cm=patient.motion_measure_cm(),
+                          table_motion_cm=settings.breathing.motion_cm,
+                          n_rows=int(voxel_index.size), n_spots=plan.n_spots,
+                          n_layers=plan.n_layers,
+                          field_angles_deg=tuple(float(a) for a in plan.gantry_deg))
+    mapped = {roi: c.name for roi, c in map_rois(ct.structure_set.rois, settings.synonyms,
+                                                  str(ct.structure_set.path)).items()}
+    vv = patient.grid.voxel_volume_cm3
+    for roi in ("CTV", "ITV", "CTV+1cm", "heart", "esophagus", patient.tumour_lung,
+                "healthy lung", "body"):
+        report.roi_volumes_cm3[roi] = float(patient.masks[roi].sum()) * vv
+        if roi in mapped:
+            report.roi_sources[roi] = f"structure set '{mapped[roi]}'"
+    if "body" not in mapped:
+        report.roi_sources["body"] = "CT threshold"
+    if patient.itv_source == "registration":
+        report.roi_sources["ITV"] = "registration"
+
+    prov = {"stage": "import", "patient": settings.name, "patient_config": str(patient_toml),
+            "import_config": ";".join(settings.sources[1:]),
+            "import_config_hash": config_hash(settings.registration) + config_hash(settings.grid),
+            "hu_calibration": cal.name, "hu_calibration_source": cal.source,
+            "beam_model": str(bm.name), "rel_cutoff": float(DEFAULT_REL_CUTOFF),
+            "isocentre_cm": ",".join(f"{v:.6f}" for v in plan.isocentre_cm),
+            "dicom_study_uid": ct.series[0].study_uid,
+            "dicom_frame_of_reference_uid": ct.series[0].frame_uid,
+            "dicom_rtstruct_sop_uid": ct.structure_set.sop_uid,
+            "dicom_rtstruct_sha256": ct.structure_set.sha256,
+            "registration_method": settings.registration.method,
+            "tumour_lung": patient.tumour_lung, "itv_source": patient.itv_source,
+            "motion_measured_cm": report.motion_cm,
+            "roi_names": ";".join(f"{k}={v}" for k, v in mapped.items())}
+    for s in ct.series:
+        prov[f"dicom_phase_{s.phase:02d}_series_uid"] = s.series_uid
+        prov[f"dicom_phase_{s.phase:02d}_sha256"] = s.sha256
+    for q in patient.quality:
+        prov[f"registration_phase_{q.phase:02d}"] = (
+            f"residual {q.residual_before_hu:.2f}->{q.residual_after_hu:.2f} HU; inverse "
+            f"consistency {q.inverse_consistency_mean_mm:.3f}/{q.inverse_consistency_max_mm:.3f} "
+            f"mm; det J {q.jacobian_min:.4f}..{q.jacobian_max:.4f}")
+    for k, v in vars(settings.registration).items():
+        prov[f"registration_{k}"] = ",".join(map(str, v)) if isinstance(v, tuple) else v
+    grid = patient.grid
+    data = SpotData(
+        name=settings.name, grid_shape=tuple(int(n) for n in grid.shape),
+        voxel_size_cm=float(grid.voxel_size_cm), origin_cm=tuple(float(o) for o in grid.origin_cm),
+        voxel_index=voxel_index, voxel_volume=np.full(voxel_index.size, grid.voxel_volume_cm3),
+        rois=rois, spots=plan.spot_table(), dose_influence=[],
+        reference_phase=int(patient.reference_phase),
+        mean_period_s=float(settings.breathing.mean_period_s),
+        sd_period_s=float(settings.breathing.sd_period_s),
+        field_angles_deg=np.asarray(plan.gantry_deg, float),
+        roi_masks={k: np.asarray(v, bool) for k, v in patient.masks.items()},
+        density=np.stack(patient.densities).astype(np.float32),
+        provenance=provenance(**prov))
+
+    def phases():
+        for s in range(N_PHASES):
+            ts = time.perf_counter()
+            mat = phase_matrix(patient, plan, s, voxel_index, bm, rsp=rsp[s])
+            say(f"  dose phase {s}: nnz {mat.nnz:,d} ({time.perf_counter() - ts:.1f} s)")
+            yield mat
+
+    path = write_spot_data(out, data, phases=phases())
+    report.path = Path(path)
+    report.patient = patient
+    report.file_bytes = Path(path).stat().st_size
+    t_end = time.perf_counter()
+    report.seconds = {"read": t_read - t0, "rois + registration": t_reg - t_read,
+                      "plan + dose": t_end - t_reg}
+    return Path(path), report

@@ -1,0 +1,373 @@
+"""Reading a DICOM 4DCT (one CT series per phase) and its RT Structure Set, with checks.
+
+:func:`read_4dct` scans a directory tree (files that are not DICOM are skipped), groups the CT
+images by series, tells each series' breathing phase from its Series Description (the first
+``NN %`` in it, phase = NN / 10: ``"CT 4D 30%"``, ``"Gated, 30.0%"``, ``"T=30%"``) or from the
+``[phases]`` map of the import TOML (Series Description or Series Instance UID -> phase), and
+builds one HU volume per phase on ipao's axes. It refuses, with one line naming the series or
+file, anything it cannot read unambiguously:
+
+* a modality other than CT and RTSTRUCT; none or several structure sets;
+* a missing or duplicate phase, a series without a phase;
+* slices that are not axial head-first-supine (ImageOrientationPatient 1\\0\\0\\0\\1\\0), or
+  orientations that differ between slices or series;
+* a series with a missing slice (a gap above 1.5 slice spacings), two slices at one position
+  or uneven spacing; series whose grids (size, spacing, position) differ;
+* CT series of different Frames of Reference, or a structure set of another Frame of
+  Reference than the CT (another study's contours);
+* (for the ROIs the import uses) a contour that is open (``OPEN_PLANAR``, ``OPEN_NONPLANAR``),
+  empty (fewer than 3 points), not planar or not on a CT slice, or an ROI without contours.
+
+Axes: ipao's (cm; x right -> left, y posterior -> anterior, z inferior -> superior) are DICOM's
+patient coordinates (mm; +x left, +y posterior, +z superior) divided by 10 with y negated.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..core.errors import IpaoError
+from .dicom_export import AXIAL_ORIENTATION
+
+N_PHASES = 10
+_PERCENT = re.compile(r"(\d{1,3}(?:\.\d+)?)\s*%")
+POSITION_TOL_MM = 0.01
+
+
+def _pydicom():
+    try:
+        import pydicom
+    except ImportError:  # pragma: no cover - the dependency is declared
+        raise IpaoError("DICOM needs pydicom: pip install 'ipao[dicom]'") from None
+    return pydicom
+
+
+@dataclass
+class CtSeries:
+    """One phase's CT series, on ipao's axes."""
+
+    phase: int
+    series_uid: str
+    study_uid: str
+    frame_uid: str
+    description: str
+    files: list[Path]
+    sha256: str                 # of the sorted per-file digests
+    hu: np.ndarray              # float32 (nx, ny, nz)
+    origin_cm: np.ndarray       # centre of voxel (0, 0, 0)
+    spacing_cm: np.ndarray      # (3,)
+
+
+@dataclass
+class RoiContours:
+    """One ROI of a structure set: name and closed planar contours (z mm, (n, 2) x, y cm)."""
+
+    name: str
+    number: int
+    contours: list[tuple[float, np.ndarray]] = field(default_factory=list)
+    kinds: list[str] = field(default_factory=list)
+    n_points: list[int] = field(default_factory=list)
+    nonplanar: list[bool] = field(default_factory=list)
+
+
+@dataclass
+class StructureSet:
+    path: Path
+    sop_uid: str
+    frame_uid: str
+    study_uid: str
+    sha256: str
+    rois: dict[str, RoiContours]
+
+
+@dataclass
+class FourDct:
+    """The 10 phases (index = phase) and the structure set."""
+
+    directory: Path
+    series: list[CtSeries]
+    structure_set: StructureSet
+    skipped_files: int = 0
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(int(n) for n in self.series[0].hu.shape)
+
+    @property
+    def origin_cm(self) -> np.ndarray:
+        return self.series[0].origin_cm
+
+    @property
+    def spacing_cm(self) -> np.ndarray:
+        return self.series[0].spacing_cm
+
+
+def phase_of_description(description: str) -> int | None:
+    """Phase 0-9 of a Series Description's ``NN %`` (NN a multiple of 10 up to 90), else None."""
+    m = _PERCENT.search(description or "")
+    if m is None:
+        return None
+    pct = float(m.group(1))
+    if pct % 10 != 0 or not 0 <= pct <= 90:
+        return None
+    return int(pct // 10)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _get(ds, key: str, where: str):
+    value = getattr(ds, key, None)
+    if value is None or value == "":
+        raise IpaoError(f"{where}: DICOM attribute {key} is missing")
+    return value
+
+
+def _scan(directory: Path):
+    pydicom = _pydicom()
+    from pydicom.errors import InvalidDicomError
+
+    if not directory.is_dir():
+        raise IpaoError(f"{directory}: not a directory (expected a folder of DICOM files)")
+    headers = []
+    skipped = 0
+    for path in sorted(p for p in directory.rglob("*") if p.is_file()):
+        try:
+            ds = pydicom.dcmread(path, stop_before_pixels=True)
+        except InvalidDicomError:
+            skipped += 1
+            continue
+        except Exception as exc:  # noqa: BLE001 - a corrupt file is the user's input
+            raise IpaoError(f"{path}: unreadable DICOM file ({type(exc).__name__}: {exc})") from None
+        headers.append((path, ds))
+    if not headers:
+        raise IpaoError(f"{directory}: no DICOM files found")
+    return headers, skipped
+
+
+def read_4dct(directory: str | Path, phase_map: dict[str, int] | None = None) -> FourDct:
+    """Read and check the 4DCT and structure set in ``directory`` (see the module docstring).
+
+    ``phase_map``: Series Description or Series Instance UID -> phase (0-9), taking precedence
+    over the description's percent."""
+    directory = Path(directory)
+    headers, skipped = _scan(directory)
+    ct: dict[str, list] = {}
+    rtstructs = []
+    for path, ds in headers:
+        modality = str(getattr(ds, "Modality", "") or "")
+        if modality == "CT":
+            ct.setdefault(str(_get(ds, "SeriesInstanceUID", str(path))), []).append((path, ds))
+        elif modality == "RTSTRUCT":
+            rtstructs.append((path, ds))
+        else:
+            raise IpaoError(f"{path}: modality '{modality or 'none'}' (series "
+                            f"'{getattr(ds, 'SeriesDescription', '')}'); the import reads CT "
+                            "series and one RT Structure Set only")
+    if not ct:
+        raise IpaoError(f"{directory}: no CT series found")
+    if not rtstructs:
+        raise IpaoError(f"{directory}: no RT Structure Set (RTSTRUCT) found")
+    if len(rtstructs) > 1:
+        names = ", ".join(p.name for p, _ in rtstructs)
+        raise IpaoError(f"{directory}: {len(rtstructs)} RT Structure Sets ({names}); keep one")
+
+    # ---- orientation: the same for every slice, and the one supported -----------------
+    first_iop = None
+    for items in ct.values():
+        for path, ds in items:
+            iop = np.asarray([float(v) for v in _get(ds, "ImageOrientationPatient", str(path))])
+            if iop.shape != (6,):
+                raise IpaoError(f"{path}: ImageOrientationPatient must have 6 values")
+            if first_iop is None:
+                first_iop = (iop, path)
+            elif np.max(np.abs(iop - first_iop[0])) > 1e-4:
+                raise IpaoError(f"{path}: mixed orientations: ImageOrientationPatient "
+                                f"{_fmt(iop)} differs from {_fmt(first_iop[0])} of "
+                                f"{first_iop[1].name}")
+    if np.max(np.abs(first_iop[0] - np.asarray(AXIAL_ORIENTATION))) > 1e-4:
+        raise IpaoError(f"{first_iop[1]}: orientation {_fmt(first_iop[0])} is not supported "
+                        "(only axial slices of a head-first-supine scan, 1\\0\\0\\0\\1\\0)")
+
+    # ---- phases ---------------------------------------------------------------------------
+    phase_map = dict(phase_map or {})
+    by_phase: dict[int, tuple[str, list]] = {}
+    for uid, items in ct.items():
+        desc = str(getattr(items[0][1], "SeriesDescription", "") or "")
+        phase = phase_map.get(uid, phase_map.get(desc))
+        if phase is None:
+            phase = phase_of_description(desc)
+        if phase is None:
+            raise IpaoError(f"{items[0][0].parent}: cannot tell the breathing phase of CT series "
+                            f"'{desc}' (no '0%'..'90%' in its Series Description); map it in "
+                            "[phases] of the import TOML")
+        if phase in by_phase:
+            other = str(getattr(by_phase[phase][1][0][1], "SeriesDescription", ""))
+            raise IpaoError(f"{directory}: duplicate phase {phase}: series '{other}' and "
+                            f"'{desc}'")
+        by_phase[phase] = (uid, items)
+    missing = [p for p in range(N_PHASES) if p not in by_phase]
+    if missing:
+        raise IpaoError(f"{directory}: missing phase(s) {', '.join(map(str, missing))} "
+                        f"(found {len(by_phase)} CT series, phases "
+                        f"{', '.join(map(str, sorted(by_phase)))}); the import needs 10")
+
+    series = [_read_series(p, *by_phase[p]) for p in range(N_PHASES)]
+    ref = series[0]
+    for s in series[1:]:
+        if s.frame_uid != ref.frame_uid:
+            raise IpaoError(f"{s.files[0].parent}: phase {s.phase} has Frame of Reference "
+                            f"{s.frame_uid}, phase 0 {ref.frame_uid}: the phases are not of "
+                            "one 4DCT")
+        if (s.hu.shape != ref.hu.shape or np.max(np.abs(s.spacing_cm - ref.spacing_cm)) > 1e-5
+                or np.max(np.abs(s.origin_cm - ref.origin_cm)) > POSITION_TOL_MM / 10):
+            raise IpaoError(f"{s.files[0].parent}: mixed grids: phase {s.phase} is "
+                            f"{_grid_text(s)}, phase 0 {_grid_text(ref)}; all phases must share "
+                            "one grid")
+    path, ds = rtstructs[0]
+    sset = _read_structure_set(path, ds)
+    if sset.frame_uid != ref.frame_uid:
+        raise IpaoError(f"{path}: the structure set's Frame of Reference {sset.frame_uid} is not "
+                        f"the CT's ({ref.frame_uid}): it belongs to another scan")
+    return FourDct(directory=directory, series=series, structure_set=sset, skipped_files=skipped)
+
+
+def _fmt(v) -> str:
+    return "\\".join(f"{x:g}" for x in v)
+
+
+def _grid_text(s: CtSeries) -> str:
+    shape = "x".join(str(n) for n in s.hu.shape)
+    sp = "x".join(f"{10 * v:g}" for v in s.spacing_cm)
+    o = ", ".join(f"{10 * v:g}" for v in s.origin_cm)
+    return f"{shape} voxels of {sp} mm at ({o}) mm"
+
+
+def _read_series(phase: int, uid: str, items: list) -> CtSeries:
+    pydicom = _pydicom()
+    folder = items[0][0].parent
+    desc = str(getattr(items[0][1], "SeriesDescription", "") or "")
+    where = f"{folder} (phase {phase}, '{desc}')"
+    rows = {int(_get(ds, "Rows", str(p))) for p, ds in items}
+    cols = {int(_get(ds, "Columns", str(p))) for p, ds in items}
+    spacing = {tuple(round(float(v), 6) for v in _get(ds, "PixelSpacing", str(p))) for p, ds in items}
+    if len(rows) > 1 or len(cols) > 1 or len(spacing) > 1:
+        raise IpaoError(f"{where}: mixed grids: slices of different size or pixel spacing")
+    frames = {str(_get(ds, "FrameOfReferenceUID", str(p))) for p, ds in items}
+    if len(frames) > 1:
+        raise IpaoError(f"{where}: slices of different Frames of Reference")
+    pos = np.asarray([[float(v) for v in _get(ds, "ImagePositionPatient", str(p))]
+                      for p, ds in items])
+    order = np.argsort(pos[:, 2], kind="stable")
+    pos = pos[order]
+    items = [items[i] for i in order]
+    if np.max(np.ptp(pos[:, :2], axis=0)) > POSITION_TOL_MM:
+        raise IpaoError(f"{where}: mixed grids: slices are shifted in-plane (ImagePositionPatient "
+                        "x, y differ)")
+    nz = len(items)
+    if nz < 2:
+        raise IpaoError(f"{where}: a single slice; a 3-D CT series is needed")
+    dz = np.diff(pos[:, 2])
+    if np.any(dz < POSITION_TOL_MM):
+        k = int(np.argmax(dz < POSITION_TOL_MM))
+        raise IpaoError(f"{where}: two slices at z = {pos[k, 2]:g} mm")
+    step = float(np.median(dz))
+    if np.any(dz > 1.5 * step):
+        k = int(np.argmax(dz > 1.5 * step))
+        raise IpaoError(f"{where}: missing slice between z = {pos[k, 2]:g} and "
+                        f"{pos[k + 1, 2]:g} mm (spacing {step:g} mm)")
+    if np.max(np.abs(dz - step)) > max(POSITION_TOL_MM, 1e-3 * step):
+        raise IpaoError(f"{where}: uneven slice spacing ({dz.min():g}-{dz.max():g} mm)")
+    (n_rows,), (n_cols,), ((dr, dc),) = rows, cols, spacing
+    hu = np.empty((n_cols, n_rows, nz), np.float32)
+    digests = []
+    for k, (path, _) in enumerate(items):
+        try:
+            ds = pydicom.dcmread(path)
+            px = ds.pixel_array
+        except Exception as exc:  # noqa: BLE001 - a corrupt file is the user's input
+            raise IpaoError(f"{path}: unreadable pixel data ({type(exc).__name__}: {exc})") from None
+        if px.shape != (n_rows, n_cols):
+            raise IpaoError(f"{path}: pixel data of shape {px.shape}, expected ({n_rows}, {n_cols})")
+        slope = float(getattr(ds, "RescaleSlope", 1.0) or 1.0)
+        intercept = float(getattr(ds, "RescaleIntercept", 0.0) or 0.0)
+        hu[:, :, k] = (px.astype(np.float32) * slope + intercept)[::-1, :].T
+        digests.append(_sha256(path))
+    first = items[0][1]
+    origin = np.array([pos[0, 0], -(pos[0, 1] + (n_rows - 1) * dr), pos[0, 2]]) / 10.0
+    return CtSeries(
+        phase=phase, series_uid=uid, study_uid=str(getattr(first, "StudyInstanceUID", "")),
+        frame_uid=frames.pop(), description=desc, files=[p for p, _ in items],
+        sha256=hashlib.sha256("".join(sorted(digests)).encode()).hexdigest(), hu=hu,
+        origin_cm=origin, spacing_cm=np.array([dc, dr, step]) / 10.0)
+
+
+def _read_structure_set(path: Path, ds) -> StructureSet:
+    pydicom = _pydicom()
+    ds = pydicom.dcmread(path)
+    frame = ""
+    seq = getattr(ds, "ReferencedFrameOfReferenceSequence", None)
+    if seq:
+        frame = str(getattr(seq[0], "FrameOfReferenceUID", "") or "")
+    if not frame:
+        frame = str(getattr(ds, "FrameOfReferenceUID", "") or "")
+    if not frame:
+        raise IpaoError(f"{path}: the structure set names no Frame of Reference")
+    rois: dict[str, RoiContours] = {}
+    numbers: dict[int, RoiContours] = {}
+    for item in getattr(ds, "StructureSetROISequence", None) or []:
+        name = str(getattr(item, "ROIName", "") or "").strip()
+        ref_frame = str(getattr(item, "ReferencedFrameOfReferenceUID", "") or frame)
+        if ref_frame != frame:
+            raise IpaoError(f"{path}: ROI '{name}' refers to Frame of Reference {ref_frame}, the "
+                            f"structure set to {frame}")
+        roi = RoiContours(name=name, number=int(getattr(item, "ROINumber", -1)))
+        rois[name] = roi
+        numbers[roi.number] = roi
+    if not rois:
+        raise IpaoError(f"{path}: the structure set has no ROIs")
+    for rc in getattr(ds, "ROIContourSequence", None) or []:
+        roi = numbers.get(int(getattr(rc, "ReferencedROINumber", -1)))
+        if roi is None:
+            continue
+        for c in getattr(rc, "ContourSequence", None) or []:
+            kind = str(getattr(c, "ContourGeometricType", "") or "")
+            data = np.asarray([float(v) for v in (getattr(c, "ContourData", None) or [])])
+            n = data.size // 3 if data.size % 3 == 0 else -1
+            pts = data.reshape(-1, 3) if n > 0 else np.zeros((0, 3))
+            roi.kinds.append(kind)
+            roi.n_points.append(n)
+            planar = len(pts) == 0 or float(np.ptp(pts[:, 2])) <= POSITION_TOL_MM
+            roi.nonplanar.append(not planar)
+            z = float(pts[:, 2].mean()) if len(pts) else float("nan")
+            roi.contours.append((z, np.stack([pts[:, 0], -pts[:, 1]], axis=1) / 10.0))
+    return StructureSet(path=path, sop_uid=str(getattr(ds, "SOPInstanceUID", "")), frame_uid=frame,
+                        study_uid=str(getattr(ds, "StudyInstanceUID", "")), sha256=_sha256(path),
+                        rois=rois)
+
+
+def check_roi(roi: RoiContours, where: str) -> None:
+    """One-line error unless every contour of ``roi`` is closed, planar and has >= 3 points,
+    and there is at least one."""
+    if not roi.contours:
+        raise IpaoError(f"{where}: ROI '{roi.name}' has no contours")
+    for (z, _), kind, n, nonplanar in zip(roi.contours, roi.kinds, roi.n_points, roi.nonplanar,
+                                          strict=True):
+        at = f"z = {z:g} mm" if np.isfinite(z) else "a contour"
+        if kind != "CLOSED_PLANAR":
+            raise IpaoError(f"{where}: ROI '{roi.name}': {kind or 'untyped'} contour at {at}; the "
+                            "import needs closed planar outlines (CLOSED_PLANAR)")
+        if n < 3:
+            raise IpaoError(f"{where}: ROI '{roi.name}': empty contour ({max(n, 0)} points) at {at}")
+        if nonplanar:
+            raise IpaoError(f"{where}: ROI '{roi.name}': contour at {at} is not in one axial plane")

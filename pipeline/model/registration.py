@@ -1,0 +1,236 @@
+"""Deformable registration of the reference phase to every phase (SimpleITK demons).
+
+The dose engine needs, per phase ``s``, the *pull map*: where the tissue of each reference-
+phase voxel sits in phase ``s``. A registration with the reference phase as the fixed image
+and phase ``s`` as the moving one gives exactly that: its displacement field ``u_s`` lives on
+the reference grid and maps a reference point ``x`` to ``x + u_s(x)`` in phase ``s``
+(ITK's transforms map fixed-image points to moving-image points).
+
+Method (``[registration]`` of the import TOML, :class:`RegistrationConfig`): symmetric-forces
+demons (Thirion's demons with the symmetric gradient of Vercauteren et al.; SimpleITK's
+``FastSymmetricForcesDemonsRegistrationFilter``), on the CT numbers clipped to
+``intensity_window_hu``, multi-resolution over ``shrink_factors`` with ``iterations`` per
+level; every update is smoothed by a Gaussian of ``update_smoothing_mm`` (fluid-like
+regularisation) and the displacement field by one of ``smoothing_mm`` (elastic). The field of
+a coarse level, resampled, starts the next. The default window clips the lung to -600 HU:
+lung density changes with the breathing (mass is conserved as the lung expands), and demons
+would read those HU changes as motion; the lung's edges, vessels, the tumour and the
+diaphragm drive the registration instead. The defaults were chosen on the tiny phantom's
+export (tests/test_dicom.py: mean error 0.8 mm, 95th percentile 1.2 mm inside the ITV at the
+largest motion, 4 mm voxels); with ``smoothing_mm = 4`` and no update smoothing the tumour's
+motion was underestimated by ~20 %.
+
+Quality reported per phase (:class:`RegistrationQuality`), inside the body:
+
+* residual: RMS HU difference between the reference and phase ``s`` before and after warping
+  phase ``s`` by the field;
+* inverse consistency (``inverse_consistency = true``): phase ``s`` is registered back to the
+  reference independently, giving ``v_s``, and ``|u_s(x) + v_s(x + u_s(x))|`` (mean and max,
+  mm) measures how far the two are from being each other's inverse;
+* the range of the Jacobian determinant of ``x -> x + u_s(x)`` (a value <= 0 is a fold).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from ..core.config import check
+from ..core.errors import IpaoError
+
+
+def _sitk():
+    try:
+        import SimpleITK as sitk
+    except ImportError:  # pragma: no cover - the dependency is declared
+        raise IpaoError("the registration needs SimpleITK: pip install 'ipao[dicom]'") from None
+    return sitk
+
+
+@dataclass(frozen=True)
+class RegistrationConfig:
+    """The ``[registration]`` table of the import TOML."""
+
+    method: str = field(default="demons", metadata=check(choices=("demons", "bspline")))
+    shrink_factors: tuple[int, ...] = field(default=(4, 2, 1), metadata=check(1, 16))
+    iterations: tuple[int, ...] = field(default=(80, 60, 40), metadata=check(1, 2000))
+    smoothing_mm: float = field(default=3.0, metadata=check(0.0, 50.0))
+    update_smoothing_mm: float = field(default=16.0, metadata=check(0.0, 100.0))
+    intensity_window_hu: tuple[float, ...] = field(default=(-600.0, 100.0),
+                                                  metadata=check(-2000.0, 5000.0))
+    inverse_consistency: bool = True
+    # bspline: control-point spacing of the finest grid, mm; optimiser iterations per level
+    bspline_spacing_mm: float = field(default=20.0, metadata=check(2.0, 200.0))
+    sampling_fraction: float = field(default=0.25, metadata=check(0.01, 1.0))
+
+    def validate(self) -> str | None:
+        if len(self.shrink_factors) != len(self.iterations) or not self.shrink_factors:
+            return "shrink_factors and iterations must have the same, non-zero length"
+        if list(self.shrink_factors) != sorted(self.shrink_factors, reverse=True):
+            return "shrink_factors must not increase (coarse to fine)"
+        if len(self.intensity_window_hu) != 2 or self.intensity_window_hu[0] >= self.intensity_window_hu[1]:
+            return "intensity_window_hu: expected [low, high] with low < high"
+        return None
+
+
+@dataclass
+class RegistrationQuality:
+    phase: int
+    residual_before_hu: float
+    residual_after_hu: float
+    inverse_consistency_mean_mm: float
+    inverse_consistency_max_mm: float
+    jacobian_min: float
+    jacobian_max: float
+    seconds: float
+
+    def line(self) -> str:
+        ic = ("" if not np.isfinite(self.inverse_consistency_mean_mm) else
+              f", inverse consistency {self.inverse_consistency_mean_mm:.2f} mm mean / "
+              f"{self.inverse_consistency_max_mm:.2f} mm max")
+        return (f"phase {self.phase}: residual {self.residual_before_hu:.1f} -> "
+                f"{self.residual_after_hu:.1f} HU RMS{ic}, det J {self.jacobian_min:.3f}.."
+                f"{self.jacobian_max:.3f} ({self.seconds:.1f} s)")
+
+
+def _image(sitk, volume: np.ndarray, spacing_mm, origin_mm):
+    """A SimpleITK image of an ipao-axes array [x, y, z] (ITK's arrays are [z, y, x])."""
+    img = sitk.GetImageFromArray(np.ascontiguousarray(np.asarray(volume, np.float32).transpose(2, 1, 0)))
+    img.SetSpacing([float(v) for v in spacing_mm])
+    img.SetOrigin([float(v) for v in origin_mm])
+    return img
+
+
+def _field_array(sitk, field_img) -> np.ndarray:
+    """ITK displacement field -> (nx, ny, nz, 3) mm on ipao's axes."""
+    return sitk.GetArrayFromImage(field_img).transpose(2, 1, 0, 3).astype(np.float64)
+
+
+def _field_image(sitk, u_mm: np.ndarray, like):
+    img = sitk.GetImageFromArray(np.ascontiguousarray(u_mm.transpose(2, 1, 0, 3)), isVector=True)
+    img.CopyInformation(like)
+    return sitk.Cast(img, sitk.sitkVectorFloat64)
+
+
+def _demons(sitk, fixed, moving, cfg: RegistrationConfig):
+    field_img = None
+    for shrink, iters in zip(cfg.shrink_factors, cfg.iterations, strict=True):
+        if shrink > 1:
+            sigma = [0.5 * shrink * s for s in fixed.GetSpacing()]
+            f = sitk.Shrink(sitk.SmoothingRecursiveGaussian(fixed, sigma), [shrink] * 3)
+            m = sitk.Shrink(sitk.SmoothingRecursiveGaussian(moving, sigma), [shrink] * 3)
+        else:
+            f, m = fixed, moving
+        if field_img is None:
+            init = sitk.Image(f.GetSize(), sitk.sitkVectorFloat64, 3)
+            init.CopyInformation(f)
+        else:
+            init = sitk.Resample(field_img, f, sitk.Transform(), sitk.sitkLinear,
+                                 0.0, sitk.sitkVectorFloat64)
+        demons = sitk.FastSymmetricForcesDemonsRegistrationFilter()
+        demons.SetNumberOfIterations(int(iters))
+        demons.SetSmoothDisplacementField(cfg.smoothing_mm > 0)
+        # ITK takes the standard deviation in voxels of the level's image
+        demons.SetStandardDeviations(max(cfg.smoothing_mm / min(f.GetSpacing()), 1e-3))
+        demons.SetUseImageSpacing(True)
+        if cfg.update_smoothing_mm > 0:  # fluid-like: the update is smoothed too
+            demons.SetSmoothUpdateField(True)
+            demons.SetUpdateFieldStandardDeviations(cfg.update_smoothing_mm / min(f.GetSpacing()))
+        field_img = demons.Execute(f, m, init)
+    if field_img.GetSize() != fixed.GetSize():
+        field_img = sitk.Resample(field_img, fixed, sitk.Transform(), sitk.sitkLinear, 0.0,
+                                  sitk.sitkVectorFloat64)
+    return field_img
+
+
+def _bspline(sitk, fixed, moving, cfg: RegistrationConfig):
+    size_mm = [sz * sp for sz, sp in zip(fixed.GetSize(), fixed.GetSpacing(), strict=True)]
+    mesh = [max(1, int(round(L / cfg.bspline_spacing_mm))) for L in size_mm]
+    tx = sitk.BSplineTransformInitializer(fixed, mesh, order=3)
+    reg = sitk.ImageRegistrationMethod()
+    reg.SetMetricAsMeanSquares()
+    reg.SetMetricSamplingStrategy(reg.RANDOM)
+    reg.SetMetricSamplingPercentage(cfg.sampling_fraction, seed=1)
+    reg.SetInterpolator(sitk.sitkLinear)
+    reg.SetOptimizerAsLBFGSB(gradientConvergenceTolerance=1e-6,
+                             numberOfIterations=int(max(cfg.iterations)),
+                             maximumNumberOfCorrections=7, maximumNumberOfFunctionEvaluations=4000)
+    reg.SetShrinkFactorsPerLevel([int(f) for f in cfg.shrink_factors])
+    reg.SetSmoothingSigmasPerLevel([0.5 * (f - 1) for f in cfg.shrink_factors])
+    reg.SmoothingSigmasAreSpecifiedInPhysicalUnitsOff()
+    reg.SetInitialTransform(tx, inPlace=True)
+    reg.Execute(fixed, moving)
+    to_field = sitk.TransformToDisplacementFieldFilter()
+    to_field.SetReferenceImage(fixed)
+    to_field.SetOutputPixelType(sitk.sitkVectorFloat64)
+    return to_field.Execute(tx)
+
+
+def _register(sitk, fixed, moving, cfg: RegistrationConfig):
+    return (_bspline if cfg.method == "bspline" else _demons)(sitk, fixed, moving, cfg)
+
+
+def sample_field(u: np.ndarray, index_coords: np.ndarray) -> np.ndarray:
+    """Trilinear samples (n, 3) of a vector field ``u`` (nx, ny, nz, 3) at continuous voxel-
+    index coordinates (n, 3); outside the grid the nearest edge value."""
+    c = np.asarray(index_coords, float).T
+    return np.stack([ndimage.map_coordinates(u[..., d], c, order=1, mode="nearest")
+                     for d in range(3)], axis=1)
+
+
+def register_phases(hu: list[np.ndarray], spacing_cm, origin_cm, reference_phase: int,
+                    body: np.ndarray, cfg: RegistrationConfig, progress=None
+                    ) -> tuple[list[np.ndarray], list[np.ndarray | None], list[RegistrationQuality]]:
+    """Register the reference phase to every phase.
+
+    Returns ``(forward, backward, quality)``: per phase the displacement field (nx, ny, nz, 3)
+    in cm on the reference grid (reference -> phase ``s``; zeros for the reference phase), the
+    independent backward field (phase ``s`` -> reference, on the same grid; None unless
+    ``cfg.inverse_consistency``) and the quality numbers.
+    """
+    import time
+
+    sitk = _sitk()
+    lo, hi = cfg.intensity_window_hu
+    sp_mm = np.asarray(spacing_cm, float) * 10.0
+    o_mm = np.asarray(origin_cm, float) * 10.0
+    imgs = [_image(sitk, np.clip(v, lo, hi), sp_mm, o_mm) for v in hu]
+    shape = hu[reference_phase].shape
+    idx = np.stack(np.meshgrid(*[np.arange(n, dtype=float) for n in shape], indexing="ij"), axis=-1)
+    ref_clip = np.clip(hu[reference_phase], lo, hi)
+    forward, backward, quality = [], [], []
+    for s, img in enumerate(imgs):
+        t0 = time.perf_counter()
+        if s == reference_phase:
+            forward.append(np.zeros((*shape, 3)))
+            backward.append(np.zeros((*shape, 3)) if cfg.inverse_consistency else None)
+            quality.append(RegistrationQuality(s, 0.0, 0.0, 0.0 if cfg.inverse_consistency
+                                               else float("nan"), 0.0 if cfg.inverse_consistency
+                                               else float("nan"), 1.0, 1.0, 0.0))
+            continue
+        f_img = _register(sitk, imgs[reference_phase], img, cfg)
+        u_mm = _field_array(sitk, f_img)
+        mov = np.clip(hu[s], lo, hi)
+        warped = ndimage.map_coordinates(mov, (idx + u_mm / sp_mm).reshape(-1, 3).T, order=1,
+                                         mode="nearest").reshape(shape)
+        before = float(np.sqrt(np.mean((mov - ref_clip)[body] ** 2)))
+        after = float(np.sqrt(np.mean((warped - ref_clip)[body] ** 2)))
+        jac = sitk.GetArrayFromImage(sitk.DisplacementFieldJacobianDeterminant(f_img)).transpose(2, 1, 0)
+        ic_mean = ic_max = float("nan")
+        v_cm = None
+        if cfg.inverse_consistency:
+            v_mm = _field_array(sitk, _register(sitk, img, imgs[reference_phase], cfg))
+            pts = idx[body] + u_mm[body] / sp_mm
+            err = np.linalg.norm(u_mm[body] + sample_field(v_mm, pts), axis=1)
+            ic_mean, ic_max = float(err.mean()), float(err.max())
+            v_cm = v_mm / 10.0
+        forward.append(u_mm / 10.0)
+        backward.append(v_cm)
+        quality.append(RegistrationQuality(s, before, after, ic_mean, ic_max,
+                                           float(jac[body].min()), float(jac[body].max()),
+                                           time.perf_counter() - t0))
+        if progress is not None:
+            progress(quality[-1])
+    return forward, backward, quality
