@@ -12,11 +12,22 @@
 
 from __future__ import annotations
 
-import importlib
 import os
 from pathlib import Path
 
 import typer
+
+from ipao.cli import (
+    beam_model,
+    bench,
+    evaluate,
+    export_dicom,
+    generate,
+    import_dicom,
+    optimize,
+    report,
+    scenarios,
+)
 
 app = typer.Typer(
     name="ipao",
@@ -55,21 +66,22 @@ def _root(
         os.environ["IPAO_DATA"] = str(data)
 
 
-# (command name, module in ipao.cli, function): each stage lives in its own module.
+# (command name, function): each stage lives in its own module of ipao.cli, imported above by
+# name so that tools which follow imports see the command line's structure.
 COMMANDS = [
-    ("scenarios", "scenarios", "scenarios"),
-    ("beam-model", "beam_model", "beam_model"),
-    ("generate", "generate", "generate"),
-    ("optimize", "optimize", "optimize"),
-    ("evaluate", "evaluate", "evaluate"),
-    ("report", "report", "report"),
-    ("bench", "bench", "bench"),
-    ("export-dicom", "export_dicom", "export_dicom"),
-    ("import", "import_dicom", "import_dicom"),
+    ("scenarios", scenarios.scenarios),
+    ("beam-model", beam_model.beam_model),
+    ("generate", generate.generate),
+    ("optimize", optimize.optimize),
+    ("evaluate", evaluate.evaluate),
+    ("report", report.report),
+    ("bench", bench.bench),
+    ("export-dicom", export_dicom.export_dicom),
+    ("import", import_dicom.import_dicom),
 ]
 
-for _name, _module, _func in COMMANDS:
-    app.command(_name)(getattr(importlib.import_module(f"ipao.cli.{_module}"), _func))
+for _name, _func in COMMANDS:
+    app.command(_name)(_func)
 
 
 def main() -> None:  # pragma: no cover

@@ -300,6 +300,11 @@ def test_the_package_imports_itself_relatively_and_the_cli_through_ipao():
             if not in_cli and not relative and _within(target, "ipao"):
                 wrong.append(f"{f.relative_to(REPO)}:{line}: `{target}` imported absolutely "
                              "inside the package (use a relative import)")
+        for node in ast.walk(ast.parse(f.read_text())):
+            if in_cli and isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(
+                    node.func, "id", "")) in ("import_module", "__import__"):
+                wrong.append(f"{f.relative_to(REPO)}:{node.lineno}: a module imported by a "
+                             "string (import it by name, so tools that follow imports see it)")
     assert not wrong, "\n".join(wrong)
 
 
