@@ -38,6 +38,7 @@ class Stage:
     outputs: list[Path] = field(default_factory=list)
     action: Callable[[], None] | None = None  # done in this process instead of ``ipao argv``
     always: bool = False  # run even when its fingerprint is unchanged (its inputs are folders)
+    after_any: bool = False  # run when a stage before it ran now (they write its input folders)
 
 
 #: Ablations on the spot data or the plans rather than on IPAO's controller (issue 15): each is
@@ -133,9 +134,11 @@ def plan_stages(phantoms: list[str], quick: bool, workers: int, data: Path, resu
         stages.extend(_data_ablation_stages(ph, h5, exp, workers, data, results,
                                             data_ablations or [],
                                             20 if quick else ablation_scenarios))
-    # after ablations alone the report must run: its input folders have no fingerprint
+    # its input folders have no fingerprint: after ablations alone the report must run, and in
+    # any run after a stage that ran (an ablation added to a finished study updates the tables)
     stages.append(Stage("report", "report", ["report", str(results), "--spot-dir", str(data)],
-                        [results / ph for ph in phantoms], [results], always=not study))
+                        [results / ph for ph in phantoms], [results], always=not study,
+                        after_any=True))
     return stages
 
 
@@ -389,12 +392,13 @@ def run_stages(stages: list[Stage], stamps: Path, source: str, force: bool = Fal
     ipao = [sys.executable, "-m", "ipao.cli.main"]
     tty = sys.stdout.isatty()
     timings: list[tuple[str, str, float]] = []
+    ran_any = False
     for k, st in enumerate(stages, start=1):
         label = f"[stage {k}/{len(stages)}] {st.name}"
         rest = sum(expected.get(s2.name, 0.0) for s2 in stages[k:])
         stamp = stamps / (hashlib.sha1(st.name.encode()).hexdigest()[:12] + ".json")
         fp = fingerprint(st, source)
-        if not force and not st.always and stamp.exists() \
+        if not force and not st.always and not (st.after_any and ran_any) and stamp.exists() \
                 and json.loads(stamp.read_text()).get("fingerprint") == fp \
                 and all(p.exists() for p in st.outputs):
             timings.append((st.name, "skipped (inputs unchanged)", 0.0))
@@ -421,6 +425,7 @@ def run_stages(stages: list[Stage], stamps: Path, source: str, force: bool = Fal
         # stamp after success only, with the inputs as they are now (outputs may be inputs later)
         stamp.write_text(json.dumps({"stage": st.name, "fingerprint": fingerprint(st, source)}))
         timings.append((st.name, "ran", dt))
+        ran_any = True
     return 0, timings
 
 

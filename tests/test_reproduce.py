@@ -124,21 +124,29 @@ def test_set_toml_value_changes_one_value_and_keeps_the_rest():
         set_toml_value(text, "filtering", "checkpoints", "[10]")
 
 
-def test_data_ablations_run_ipro_and_ipao_on_their_own_spot_data(tmp_path):
+def test_data_ablations_run_ipro_and_ipao_on_their_own_spot_data(quick_run):
     """--data-ablations: the configuration variant shares the spot file (hard link) with a
     changed setting and its own plans; the motion variant is a regenerated phantom; both give
-    rows of the ablation table with IPRO of their own data as the reference."""
+    rows of the ablation table with IPRO of their own data as the reference. Added to the
+    finished study of ``quick_run`` (its stages up to date, skipped; the tests above have
+    compared its files): the report runs again after them."""
+    import json
     import os
 
     from ipao.core.config import load_experiment_config
     from ipao.core.store import read_plan
-    data, res = tmp_path / "data", tmp_path / "results"
-    data.mkdir()
-    cmd = [sys.executable, "-m", "ipao.reproduce", "--quick", "--workers", "1",
+    res, quick_cmd, rq = quick_run
+    assert rq.returncode == 0, rq.stderr[-2000:]
+    data = res.parent / "data"
+    runs_before = len(json.loads((res / "ablations" / "run_info.json").read_text())["runs"])
+    cmd = [sys.executable, "-m", "ipao.reproduce", "--quick", "--workers", "2",
            "--data", str(data), "--results", str(res),
            "--predictor-ablations", "", "--data-ablations", "filtering-off,motion-1.5"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
+    for st in ("generate tiny", "optimize tiny", "evaluate tiny (study)"):
+        assert f"{st}: up to date, skipped" in r.stdout, st
+    assert "report: up to date" not in r.stdout
     assert os.path.samefile(data / "tiny.h5", data / "tiny-filtering-off.h5")
     cfg = load_experiment_config(res / "ablations" / "configs" / "filtering-off.toml")
     assert cfg.filtering.enabled is False
@@ -160,12 +168,34 @@ def test_data_ablations_run_ipro_and_ipao_on_their_own_spot_data(tmp_path):
     assert "generate tiny:" not in r.stdout and "evaluate tiny (study)" not in r.stdout
     assert (res / "ablations" / "tiny" / "scenarios_trust-region.csv").exists()
     assert "trust-region" in set(pd.read_csv(res / "ablations.csv").variant)
-    assert not (res / "ablations" / "tiny" / "scenarios_oracle.csv").exists()  # none asked for
-    import json
+    assert "(oracle)" not in r.stdout and "(adaptive-period)" not in r.stdout  # none asked for
     runs = json.loads((res / "ablations" / "run_info.json").read_text())["runs"]
-    assert len(runs) == 2 and "--ablations-only" in runs[1]["command"]  # both runs recorded
+    # both runs recorded, after those before
+    assert len(runs) == runs_before + 2 and "--ablations-only" in runs[-1]["command"]
+    assert "--data-ablations" in runs[-2]["command"]
     r = subprocess.run(only[:-3] + ["--ablations-only"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "needs --ablations" in r.stderr
+
+
+def test_a_stage_after_one_that_ran_runs_again(tmp_path):
+    """The report's inputs are folders (no fingerprint): it runs again whenever a stage before
+    it ran in the same run, e.g. an ablation added to a finished study; not when nothing ran."""
+    from ipao.reproduce import Stage, run_stages
+    inp = tmp_path / "in.txt"
+    inp.write_text("1")
+    log = []
+    stages = [Stage("work", "x", ["work"], [inp], [], action=lambda: log.append("work")),
+              Stage("report", "x", ["report"], [tmp_path], [], action=lambda: log.append("report"),
+                    after_any=True)]
+    stamps = tmp_path / "stamps"
+    stamps.mkdir()
+    for _ in range(2):
+        rc, _t = run_stages(stages, stamps, "src")
+        assert rc == 0
+    assert log == ["work", "report"]  # the second run: both up to date
+    inp.write_text("2")
+    run_stages(stages, stamps, "src")
+    assert log == ["work", "report", "work", "report"]
 
 
 def np_isfinite(v) -> bool:
