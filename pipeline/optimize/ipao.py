@@ -27,6 +27,7 @@ from ..model.delivery import (
     transition_ms,
 )
 from ..model.motion import N_PHASES, BreathingScenario, FieldBreathing, Predictor
+from .active_newton import SolveBudget
 from .layer import solve_layer
 
 HORIZONS = ("layer", "two-layers", "field")
@@ -83,6 +84,20 @@ class IpaoSettings:
     trust_weight : float
         Trust region around the layer's weights before the re-optimization (unitless kappa of
         :func:`ipao.optimize.layer.solve_layer`); 0 = none (the study's).
+    horizon_solver : str
+        Solver of the multi-layer horizons (``two-layers``, ``field``) when ``solver`` is
+        ``"newton"``: ``"active-newton"`` (the same Newton iterates, each box QP on the spots
+        that can still move; 2-3x faster on P101 field horizons) or ``"newton"``.
+    deadline_ms : float or None
+        Anytime deadline of each re-optimization, ms from the start of its bookkeeping
+        (prediction, rest dose, solve): no Newton iteration starts after it and the last
+        iterate is delivered. None = none (the study's; solve times are recorded instead, so
+        that results do not depend on the machine's speed or load).
+    retime : int
+        Re-timing rounds of the next layer (docs/method.md §7.5): after the solve, recompute the
+        layer's spot times from the new weights, re-predict their phases and, if a phase
+        changed, solve again from the new weights; at most this many rounds. 0 = none (the
+        study's).
     """
 
     solver: str = "newton"
@@ -98,6 +113,9 @@ class IpaoSettings:
     incremental: bool = True
     phase_spread: float = 0.0
     trust_weight: float = 0.0
+    horizon_solver: str = "active-newton"
+    deadline_ms: float | None = None
+    retime: int = 0
     record_problems: bool = False
     problems: list = field(default_factory=list)
 
@@ -112,13 +130,24 @@ class IpaoSettings:
             raise IpaoError(f"unknown IPAO clock '{self.clock}' (known: {', '.join(CLOCKS)})")
         if self.rest_dose == "occupancy" and self.phase_occupancy is None:
             raise IpaoError("rest_dose = 'occupancy' needs the phase occupancy")
+        if not 0 <= int(self.retime) <= 3:
+            raise IpaoError(f"retime must be 0-3 rounds (got {self.retime})")
+        if self.deadline_ms is not None and not self.deadline_ms > 0.0:
+            raise IpaoError(f"deadline_ms must be > 0 (got {self.deadline_ms})")
 
     @property
     def study_controller(self) -> bool:
         """The study's controller: next layer only, rest dose in the predicted phases, the
         point prediction, no trust region."""
         return (self.horizon == "layer" and self.rest_dose == "predicted"
-                and self.phase_spread == 0.0 and self.trust_weight == 0.0)
+                and self.phase_spread == 0.0 and self.trust_weight == 0.0 and self.retime == 0)
+
+    @property
+    def plan_solver(self) -> str:
+        """The solver of this controller's horizon."""
+        if self.horizon != "layer" and self.solver == "newton":
+            return self.horizon_solver
+        return self.solver
 
 
 def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
@@ -191,7 +220,9 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
     field_end = np.zeros(spots.n_fields)
     rec = {k: [] for k in ("layer", "objective", "iterations", "predicted_correct",
                            "signal_correct", "weight_change", "phase_off_1", "phase_off_2",
-                           "phase_off_3plus", "wrong_half", "solve_ms")}
+                           "phase_off_3plus", "wrong_half", "solve_ms", "deadline_hit",
+                           "retime_rounds")}
+    solver = settings.plan_solver
     t_next = 0.0  # start time of the next layer's first spot in its field
     t_next_planned = 0.0  # the same as the controller expects it (differs with true timing)
     predicted_dose = None
@@ -204,6 +235,7 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
             t_next = t_next_planned = 0.0  # a new field starts at a fresh cycle
         replan = li > 0 or settings.first_layer == "reoptimized"
         if replan:
+            budget = None if settings.deadline_ms is None else SolveBudget.after_ms(settings.deadline_ms)
             # the controller's view: now = end of the last delivered spot's irradiation
             prev = sl.start - 1
             same_field = li > 0 and int(spots.field[prev]) == f
@@ -211,8 +243,8 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
                    if same_field else 0.0)
             rest = np.arange(sl.start, n)
             t_pred = _times_from(spots, x, rest, t_next_planned, timing)
-            s_pred = predictor.predict(predictor.observe(scenario, f, now, field_end), spots.field[rest],
-                                       t_pred)
+            observed = predictor.observe(scenario, f, now, field_end)
+            s_pred = predictor.predict(observed, spots.field[rest], t_pred)
             m = sl.stop - sl.start
             layer_idx = np.arange(sl.start, sl.stop)
             if settings.study_controller and settings.incremental:
@@ -259,10 +291,27 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
             x_before = x[plan_idx].copy()
             t0 = time.perf_counter()
             res = solve_layer(objset, constant, stack, g[plan_idx], s_pred[:plan_idx.size], x[plan_idx],
-                              settings.lower, method=settings.solver, max_iter=settings.max_iter,
+                              settings.lower, method=solver, max_iter=settings.max_iter,
                               rtol=settings.rtol, layer_in_constant=layer_in_constant,
                               phase_spread=settings.phase_spread,
-                              trust_weight=settings.trust_weight)
+                              trust_weight=settings.trust_weight, budget=budget)
+            rounds = 0
+            while rounds < settings.retime and not (budget is not None and budget.expired()):
+                # the new weights move the layer's own spot times: re-predict and, if a phase
+                # changed, solve again from the new weights
+                x_try = x.copy()
+                x_try[plan_idx] = np.maximum(res.x, settings.lower)
+                s_new = predictor.predict(observed, spots.field[rest],
+                                          _times_from(spots, x_try, rest, t_next_planned, timing))
+                if np.array_equal(s_new[:m], s_pred[:m]):
+                    break
+                rounds += 1
+                s_pred[:m] = s_new[:m]  # only the next layer is re-timed
+                res = solve_layer(objset, constant, stack, g[plan_idx], s_pred[:plan_idx.size],
+                                  x_try[plan_idx], settings.lower, method=solver,
+                                  max_iter=settings.max_iter, rtol=settings.rtol,
+                                  phase_spread=settings.phase_spread,
+                                  trust_weight=settings.trust_weight, budget=budget)
             wall = time.perf_counter() - t0
             if layer_in_constant:
                 # the layer leaves the prediction: it is delivered next
@@ -294,6 +343,8 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
             for k, v in phase_errors(predicted_layer, phases[sl]).items():
                 rec[k].append(v)
             rec["solve_ms"].append(1000.0 * wall)
+            rec["deadline_hit"].append(bool(budget is not None and budget.hit))
+            rec["retime_rounds"].append(rounds)
         last = sl.stop - 1
         end_last = spot_end_ms(start[last], x[last], timing, None if scale is None else scale[last])
         field_end[f] = end_last

@@ -14,11 +14,15 @@ Methods (:func:`solve_layer`):
   the layer's voxel footprint (its columns extracted once on the rows they touch, the objective
   on those rows with a constant for the rest, :class:`ipao.optimize.layer_problem.LayerProblem`);
   each iteration solves the box QP on the small dense generalised Hessian exactly;
+* ``"active-newton"``: the same Newton iterates with each box QP solved on the spots that can
+  still move (:func:`ipao.optimize.active_newton.active_newton`), for horizons of many layers
+  (hundreds to thousands of spots, where the dense QP costs seconds); anytime under a
+  :class:`ipao.optimize.active_newton.SolveBudget`;
 * ``"lbfgs"``: L-BFGS-B (own relative stopping test) on the same restricted problem;
 * ``"clarabel"``: the exact cvxpy + Clarabel model (:func:`ipao.optimize.reference.solve_layer_exact`),
   slow, for reference.
 
-All three use the same objective code (:class:`ipao.objectives.ObjectiveSet`, restricted).
+All four use the same objective code (:class:`ipao.objectives.ObjectiveSet`, restricted).
 """
 
 from __future__ import annotations
@@ -31,11 +35,12 @@ import numpy as np
 from ..core.errors import IpaoError
 from ..dose.products import PhaseStack
 from ..model.motion import N_PHASES
+from .active_newton import SolveBudget, active_newton
 from .layer_problem import LayerProblem, LayerProblemSum, ProximalTerm
 from .objectives import ObjectiveSet
 from .solvers import lbfgsb, projected_newton
 
-LAYER_METHODS = ("newton", "lbfgs", "clarabel")
+LAYER_METHODS = ("newton", "active-newton", "lbfgs", "clarabel")
 
 
 @dataclass
@@ -52,6 +57,8 @@ class LayerResult:
     wall_s : float
         Wall time including the extraction of the layer's columns.
     solver : str
+    budget_hit : bool
+        A :class:`SolveBudget` stopped the solve before its tolerance.
     rows : (n_rows,) int64 or None
         The rows the layer touches (``"newton"`` and ``"lbfgs"``).
     layer_dose0 : (n_rows,) float64 or None
@@ -66,6 +73,7 @@ class LayerResult:
     wall_s: float
     solver: str
     rows: np.ndarray | None = None
+    budget_hit: bool = False
     layer_dose0: np.ndarray | None = None
 
 
@@ -73,7 +81,8 @@ def solve_layer(objset: ObjectiveSet, constant_dose: np.ndarray, stack: PhaseSta
                 layer_spots: np.ndarray, layer_phases: np.ndarray, x0: np.ndarray,
                 lower: float, method: str = "newton", max_iter: int | None = None,
                 rtol: float | None = 1e-10, layer_in_constant: bool = False,
-                phase_spread: float = 0.0, trust_weight: float = 0.0) -> LayerResult:
+                phase_spread: float = 0.0, trust_weight: float = 0.0,
+                budget: SolveBudget | None = None) -> LayerResult:
     """Minimise the objective over one layer's weights with the rest of the dose fixed.
 
     Parameters
@@ -91,7 +100,7 @@ def solve_layer(objset: ObjectiveSet, constant_dose: np.ndarray, stack: PhaseSta
         Start (current planned weights of the layer).
     lower : float
         Minimum spot weight l, MU.
-    method : ``"newton"`` | ``"lbfgs"`` | ``"clarabel"``
+    method : ``"newton"`` | ``"active-newton"`` | ``"lbfgs"`` | ``"clarabel"``
     max_iter : int, optional
         Iteration budget (the study's is ``budgets.ipao_layer_iterations``); ``None``: to tolerance.
     rtol : float
@@ -107,6 +116,10 @@ def solve_layer(objset: ObjectiveSet, constant_dose: np.ndarray, stack: PhaseSta
         Trust region (ablation): add ``(kappa / 2) * hbar * ||x - x0||^2``, with ``hbar`` the
         mean diagonal of the layer's Hessian at ``x0``, so that kappa is unitless (kappa = 1:
         moving one spot by 1 MU costs about what its own dose term curves by). 0: none.
+    budget : SolveBudget, optional
+        Deadline of the ``"newton"`` and ``"active-newton"`` solves (the extraction of the
+        columns counts towards it): no Newton iteration starts after it, the last iterate is
+        returned.
     """
     if method not in LAYER_METHODS:
         raise IpaoError(f"unknown layer solver '{method}' (known: {', '.join(LAYER_METHODS)})")
@@ -125,14 +138,19 @@ def solve_layer(objset: ObjectiveSet, constant_dose: np.ndarray, stack: PhaseSta
     prob = LayerProblem(objset, constant_dose, stack, layer_spots, layer_phases,
                         layer_in_constant=x0 if layer_in_constant else None)
     if phase_spread > 0.0 or trust_weight > 0.0:
+        if method == "active-newton":
+            raise IpaoError("the active-newton layer solver has no robust-layer or trust-region form")
         prob = _ablation_problem(prob, objset, constant_dose, stack, layer_spots, layer_phases,
                                  x0, lower, phase_spread, trust_weight, layer_in_constant)
     if method == "newton":
-        res = projected_newton(prob, x0, lower, max_iter=max_iter, rtol=rtol)
+        res = projected_newton(prob, x0, lower, max_iter=max_iter, rtol=rtol,
+                               expired=None if budget is None else budget.expired)
+    elif method == "active-newton":
+        res = active_newton(prob, x0, lower, max_iter=max_iter, rtol=rtol, budget=budget)
     else:
         res = lbfgsb(prob.value_grad, x0, lower, max_iter=max_iter or 10000, rtol=rtol)
     return LayerResult(res.x, res.fun, res.iterations, time.perf_counter() - t0, method,
-                       prob.rows, prob.layer_dose0)
+                       prob.rows, prob.layer_dose0, res.message == "budget")
 
 
 def _ablation_problem(base: LayerProblem, objset: ObjectiveSet, constant_dose: np.ndarray,

@@ -57,6 +57,65 @@ def _csr_rmatvec(indptr, indices, data, y, out):
             out[indices[p]] += np.float64(data[p]) * yr
 
 
+@numba.njit(cache=True, nogil=True)
+def _rows_hessp(indptr, indices, data, rows, h, v, out):
+    """``out = sum_{r in rows} h_r a_r (a_r . v)`` over CSR rows ``rows``: the Hessian-vector
+    product ``A^T diag(h) A v`` with the rows where h is zero skipped, fused per row (the row is
+    read once from memory for the dot product and again from cache for the update)."""
+    out[:] = 0.0
+    for t in range(rows.size):
+        r = rows[t]
+        a, b = indptr[r], indptr[r + 1]
+        acc = 0.0
+        for p in range(a, b):
+            acc += np.float64(data[p]) * v[indices[p]]
+        acc *= h[t]
+        if acc == 0.0:
+            continue
+        for p in range(a, b):
+            out[indices[p]] += np.float64(data[p]) * acc
+
+
+@numba.njit(cache=True, nogil=True)
+def _rows_hess_diag(indptr, indices, data, rows, h, out):
+    """``out_j = sum_{r in rows} h_r a_rj^2``: the diagonal of ``A^T diag(h) A``."""
+    out[:] = 0.0
+    for t in range(rows.size):
+        r = rows[t]
+        for p in range(indptr[r], indptr[r + 1]):
+            a = np.float64(data[p])
+            out[indices[p]] += h[t] * a * a
+
+
+@numba.njit(cache=True, nogil=True)
+def _rows_gram_sub(indptr, indices, data, rows, h, colpos, U):
+    """``U += sum_{r in rows} h_r b_r b_r^T`` with ``b_r`` row r's entries in the columns of a
+    subset (``colpos[j]`` = position of column j in the subset, -1 outside it); U is the
+    subset's (k, k) Gram matrix. Columns are ascending within a row, so ``pos`` is too: only
+    the upper triangle is accumulated, then mirrored."""
+    k = U.shape[0]
+    pos = np.empty(k, dtype=np.int64)
+    val = np.empty(k)
+    for t in range(rows.size):
+        r = rows[t]
+        n = 0
+        for p in range(indptr[r], indptr[r + 1]):
+            q = colpos[indices[p]]
+            if q >= 0:
+                pos[n] = q
+                val[n] = np.float64(data[p])
+                n += 1
+        w = h[t]
+        for a in range(n):
+            wa = w * val[a]
+            pa = pos[a]
+            for b in range(a, n):
+                U[pa, pos[b]] += wa * val[b]
+    for a in range(k):
+        for b in range(a + 1, k):
+            U[b, a] = U[a, b]
+
+
 class LayerProblem:
     """One energy layer's weights with the rest of the dose held constant (IPAO subproblem).
 
@@ -173,13 +232,48 @@ class LayerProblem:
         h = self.local.hess_diag(self.dose(x))
         return self.rmatvec(h * self.matvec(v))
 
-    def hessian(self, x: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
-        """Dense generalised Hessian ``A^T diag(h) A`` (m, m), from the active rows only.
+    @property
+    def nnz(self) -> int:
+        """Stored nonzeros of the extracted columns."""
+        return int(self._csr[0][-1])
 
-        The last Hessian is kept with its ``h``; the next call adds only the rows whose ``h``
-        changed (near convergence a handful), ``H += A_c^T diag(dh) A_c``. Returns a copy.
-        """
-        d = self.dose(x) if d is None else d
+    def curvature_rows(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+        """Rows with curvature at dose ``d``: their local indices, their ``h`` and their
+        nonzeros. Only these rows enter the Hessian (every other row's term is flat there)."""
+        h = self.local.hess_diag(d)
+        rows = np.flatnonzero(h != 0.0)
+        ptr = self._csr[0]
+        return rows, np.ascontiguousarray(h[rows]), int(np.sum(ptr[rows + 1] - ptr[rows]))
+
+    def hessp_rows(self, rows: np.ndarray, h_rows: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """``A^T diag(h) A v`` (m,) from the rows ``rows`` with curvature ``h_rows``
+        (:meth:`curvature_rows`): matrix-free, one pass over those rows' nonzeros."""
+        out = np.empty(self.n)
+        ptr, idx, data = self._csr
+        _rows_hessp(ptr, idx, data, rows, h_rows, np.ascontiguousarray(v, dtype=np.float64), out)
+        return out
+
+    def hess_diagonal(self, rows: np.ndarray, h_rows: np.ndarray) -> np.ndarray:
+        """Diagonal of ``A^T diag(h) A`` (m,) from the rows with curvature."""
+        out = np.empty(self.n)
+        ptr, idx, data = self._csr
+        _rows_hess_diag(ptr, idx, data, rows, h_rows, out)
+        return out
+
+    def hessian_sub(self, rows: np.ndarray, h_rows: np.ndarray, subset: np.ndarray) -> np.ndarray:
+        """Dense ``(A^T diag(h) A)[subset, subset]`` (k, k) from the rows with curvature: the
+        Hessian of the spots that can still move, O(sum over rows of their subset entries^2)."""
+        colpos = np.full(self.n, -1, dtype=np.int64)
+        colpos[subset] = np.arange(subset.size)
+        U = np.zeros((subset.size, subset.size))
+        ptr, idx, data = self._csr
+        _rows_gram_sub(ptr, idx, data, rows, h_rows, colpos, U)
+        return U
+
+    def _update_gram(self, d: np.ndarray) -> None:
+        """Bring the kept upper triangle of ``A^T diag(h) A`` to the ``h`` of dose ``d``: the
+        first call sums the rows with curvature, later calls only the rows whose ``h``
+        changed (near convergence a handful), ``H += A_c^T diag(dh) A_c``."""
         h = self.local.hess_diag(d)
         if self._h is None:
             rows = np.flatnonzero(h != 0.0)
@@ -192,9 +286,24 @@ class LayerProblem:
             ptr, idx, data = self._csr
             _gram_upper(ptr, idx, data, rows, dh, self._H)
         self._h = h
+
+    def hessian(self, x: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        """Dense generalised Hessian ``A^T diag(h) A`` (m, m), from the active rows only
+        (kept between calls and updated, :meth:`_update_gram`). Returns a copy."""
+        d = self.dose(x) if d is None else d
+        self._update_gram(d)
         H = np.triu(self._H)
         H += H.T
         H[np.diag_indices_from(H)] *= 0.5
+        return H
+
+    def hessian_block(self, d: np.ndarray, subset: np.ndarray) -> np.ndarray:
+        """``(A^T diag(h) A)[subset, subset]`` at dose ``d`` (k, k), symmetric, from the kept
+        Hessian (:meth:`_update_gram`): O(k^2) once the rows are summed."""
+        self._update_gram(d)
+        U = self._H[np.ix_(subset, subset)]
+        H = np.triu(U)
+        H += np.triu(U, 1).T
         return H
 
     def line(self, d: np.ndarray, u: np.ndarray, alpha: float) -> tuple[float, float, float]:

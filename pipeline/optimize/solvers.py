@@ -525,9 +525,24 @@ def box_qp(H: np.ndarray, c: np.ndarray, lower: np.ndarray, y0: np.ndarray,
     return _primal_active_set(H, c, lower, y0, guess)
 
 
+def dense_newton_point(problem, x: np.ndarray, d: np.ndarray, g: np.ndarray,
+                       lower: np.ndarray) -> np.ndarray:
+    """The Newton point of :func:`projected_newton`: the exact minimiser over y >= l of the
+    quadratic model at x on the dense generalised Hessian of all m spots (:func:`box_qp`)."""
+    H = problem.hessian(x, d)
+    # proximal regularisation keeps flat directions (spots touching no active voxel)
+    # where they are and makes the QP strictly convex; it vanishes at a fixed point
+    H[np.diag_indices_from(H)] += 1e-9 * max(float(np.max(np.diag(H), initial=0.0)),
+                                             1e-300)
+    active = (x <= lower) & (g > 0.0)
+    return box_qp(H, g - H @ x, lower, x, active)
+
+
 def projected_newton(problem, x0: np.ndarray, lower: float | np.ndarray,
                      max_iter: int | None = None, rtol: float = 1e-10,
-                     on_iter: Callable[[np.ndarray, float], None] | None = None) -> SolveResult:
+                     on_iter: Callable[[np.ndarray, float], None] | None = None,
+                     newton_point: Callable | None = None,
+                     expired: Callable[[], bool] | None = None) -> SolveResult:
     """Exact Newton / active-set method for a small dense problem (see module docstring).
 
     ``problem`` needs ``dose(x)``, ``A`` (rows x m, sparse), ``local`` (its ObjectiveSet on the
@@ -535,6 +550,12 @@ def projected_newton(problem, x0: np.ndarray, lower: float | np.ndarray,
     Stops when an iteration decreases f by at most ``rtol * |f|`` (on a piecewise quadratic,
     once the active pattern settles the next step is exact and the one after it is zero),
     or after ``max_iter`` iterations (default 100).
+
+    ``newton_point(problem, x, d, g, lower)`` gives the minimiser of the quadratic model over the
+    box (default :func:`dense_newton_point`; :func:`ipao.optimize.active_newton.reduced_newton_point`
+    solves the same QP on the spots that can still move). ``expired()``, checked before every
+    iteration, ends the solve early with the current (feasible, best so far) iterate; the
+    result's ``message`` is then ``"budget"``.
     """
     t0 = time.perf_counter()
     max_iter = 100 if max_iter is None else int(max_iter)
@@ -548,15 +569,14 @@ def projected_newton(problem, x0: np.ndarray, lower: float | np.ndarray,
     f, _, gd = problem.local.evaluate(d)
     evals += 1
     history.append(f)
+    newton_point = dense_newton_point if newton_point is None else newton_point
+    message = ""
     for it in range(1, max_iter + 1):  # noqa: B007
+        if expired is not None and expired():
+            message = "budget"
+            break
         g = problem.rmatvec(gd) if hasattr(problem, "rmatvec") else problem.AT @ gd
-        H = problem.hessian(x, d)
-        # proximal regularisation keeps flat directions (spots touching no active voxel)
-        # where they are and makes the QP strictly convex; it vanishes at a fixed point
-        H[np.diag_indices_from(H)] += 1e-9 * max(float(np.max(np.diag(H), initial=0.0)),
-                                                 1e-300)
-        active = (x <= lower_arr) & (g > 0.0)
-        y = box_qp(H, g - H @ x, lower_arr, x, active)
+        y = newton_point(problem, x, d, g, lower_arr)
         dx = y - x
         if not np.any(dx):
             break
@@ -583,7 +603,7 @@ def projected_newton(problem, x0: np.ndarray, lower: float | np.ndarray,
             on_iter(x, f)
         if decrease <= rtol * abs(f):
             break
-    return SolveResult(x, f, len(history) - 1, evals, time.perf_counter() - t0, history)
+    return SolveResult(x, f, len(history) - 1, evals, time.perf_counter() - t0, history, message)
 
 
 def _line_min(problem, d: np.ndarray, u: np.ndarray, slope0: float) -> float:

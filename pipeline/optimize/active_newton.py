@@ -1,0 +1,177 @@
+"""Projected Newton for horizons of many layers: the box QP on the spots that can still move.
+
+At a field horizon (all remaining layers of a field: 680-900 spots on P101, up to 2,800 on
+P114) the dense projected Newton method of :mod:`ipao.optimize.solvers` spent 75 % of its
+0.4-2.1 s per solve in the box QP on all m spots and 13 % forming their m x m Hessian (P101,
+measured; results/profile.md). Yet 80-98 % of the spots end at the minimum weight l, and after
+the first Newton step only 110-170 of 700-900 are above it. The QP's solution is fixed by its
+KKT conditions, so it can be found on a small candidate set:
+
+1. split the spots into ``Z``, held at the bound (at l with the gradient pushing outward, or
+   predicted to reach l by the diagonal Newton step ``x - g / H_ii <= l``), and the candidates
+   ``C``;
+2. solve the box QP exactly on ``C`` (:func:`ipao.optimize.solvers.box_qp` on the dense
+   ``H_CC``, formed from the rows with curvature only), with ``Z`` at l;
+3. check the multipliers of ``Z`` with one matrix-free product ``H s``; release every spot
+   whose multiplier is negative into ``C`` and repeat.
+
+The loop ends with the KKT point of the whole QP, which is unique (the model is strictly convex
+by its proximal term): the Newton point of the dense method, to rounding, at a fraction of its
+cost. The outer iteration (line search, stopping rule) is :func:`ipao.optimize.solvers.projected_newton`.
+
+Anytime: every iterate is feasible and no worse than the one before, so a solve may stop at a
+:class:`SolveBudget` deadline and deliver the last iterate.
+
+Two matrix-free alternatives were measured on the same P101 field-horizon problems and
+rejected: projected Newton-CG (Bertsekas' epsilon-active set, Jacobi-preconditioned CG) stalled
+10-60 % above the optimum after 100 iterations (CG needed over 200 iterations to a 0.1 relative
+residual on these ill-conditioned blocks, and the inexact steps never settled the active set);
+L-BFGS-B needed 1,200-3,100 iterations (2-13 s) to come within 1e-6 of it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .solvers import (
+    SolveResult,
+    _chol_solve,
+    _primal_active_set,
+    box_qp,
+    dense_newton_point,
+    projected_newton,
+)
+
+#: Candidate sets above this size are solved by :func:`_box_qp_large` (LAPACK Cholesky, and the
+#: primal active-set method started from where the primal-dual one stopped); below it by the
+#: compiled :func:`ipao.optimize.solvers.box_qp` of the one-layer solves.
+LARGE_QP = 200
+
+#: Release rounds per Newton point before it falls back to the dense QP on all spots (a
+#: safeguard; each round releases every violated spot at once).
+MAX_ROUNDS = 8
+
+
+@dataclass
+class SolveBudget:
+    """A wall-clock deadline for an anytime solve.
+
+    Parameters
+    ----------
+    deadline_s : float
+        Absolute :func:`time.perf_counter` time, s, after which no new Newton iteration starts.
+        A solve that the deadline stops depends on the machine and its load: ipao's study runs
+        measure solve times against the window instead (docs/method.md §7.6).
+    """
+
+    deadline_s: float
+    hit: bool = False
+
+    @classmethod
+    def after_ms(cls, ms: float) -> SolveBudget:
+        return cls(time.perf_counter() + ms / 1000.0)
+
+    def expired(self) -> bool:
+        if not self.hit and time.perf_counter() >= self.deadline_s:
+            self.hit = True
+        return self.hit
+
+
+def _box_qp(H, c, lower, y0, active):
+    return _box_qp_large(H, c, lower, y0, active) if c.size > LARGE_QP else box_qp(H, c, lower, y0, active)
+
+
+def _box_qp_large(H: np.ndarray, c: np.ndarray, lower: np.ndarray, y0: np.ndarray,
+                  active: np.ndarray, max_pdas: int = 8) -> np.ndarray:
+    """:func:`ipao.optimize.solvers.box_qp` for a few hundred variables or more.
+
+    The primal-dual active-set iteration, each free-block solve by LAPACK; when it has not
+    settled after ``max_pdas`` iterations (it can cycle when H is not an M-matrix), the primal
+    active-set method starts from its last active set and iterate (projected on the box)
+    instead of from ``y0``: on cold starts, where several hundred spots must reach the bound,
+    the primal method from ``y0`` fixed them one blocked step at a time (0.9 s of a 1.5 s P101
+    solve)."""
+    scale = max(float(np.max(np.abs(c), initial=0.0)), 1e-300)
+    tol = 1e-14 * scale
+    A = np.asarray(active, dtype=bool).copy()
+    y = lower.copy()
+    for _ in range(max_pdas):
+        free = ~A
+        y = lower.copy()
+        if free.any():
+            rhs = -c[free] - H[np.ix_(free, A)] @ lower[A]
+            y[free] = _chol_solve(H[np.ix_(free, free)], rhs)
+        lam = H @ y + c
+        new = np.where(A, lam > -tol, y < lower)
+        if np.array_equal(new, A):
+            return np.maximum(y, lower)
+        A = new
+    start = np.where(A, lower, np.maximum(y, lower))
+    return _primal_active_set(H, c, lower, start, A)
+
+
+def reduced_newton_point(problem, x: np.ndarray, d: np.ndarray, g: np.ndarray,
+                         lower: np.ndarray) -> np.ndarray:
+    """The minimiser over y >= l of the quadratic model at x, on the spots that can move.
+
+    The same QP as :func:`ipao.optimize.solvers.dense_newton_point` (the generalised Hessian at
+    ``d`` plus the proximal term ``1e-9 max_i H_ii``), solved as in the module docstring.
+
+    Parameters
+    ----------
+    problem : LayerProblem
+        Needs ``curvature_rows``, ``hess_diagonal``, ``hessian_sub`` and ``hessp_rows``.
+    x, g : (m,) float64
+        Current weights (MU, >= lower) and the objective's gradient there.
+    d : (n_rows,) float64
+        Dose on the problem's rows at x, Gy.
+    lower : (m,) float64
+        Bound l, MU.
+    """
+    rows, h_rows, _ = problem.curvature_rows(d)
+    diag = problem.hess_diagonal(rows, h_rows)
+    reg = 1e-9 * max(float(np.max(diag, initial=0.0)), 1e-300)
+    diag = diag + reg
+    at = x <= lower
+    hold = at | (x - g / diag <= lower)
+    tol = 1e-12 * max(float(np.max(np.abs(g), initial=0.0)), 1e-300)
+    s = np.zeros_like(x)
+
+    def hessp(v):
+        return problem.hessp_rows(rows, h_rows, v) + reg * v
+
+    for _ in range(MAX_ROUNDS):
+        cand = np.flatnonzero(~hold)
+        s[:] = 0.0
+        s[hold] = lower[hold] - x[hold]
+        c = g.copy()
+        if np.any(s[hold]):
+            c += hessp(s)  # the held spots' move to l, seen by the candidates
+        if cand.size:
+            H = problem.hessian_block(d, cand)
+            H[np.diag_indices_from(H)] += reg
+            xc = x[cand]
+            yc = _box_qp(H, c[cand] - H @ xc, lower[cand], xc, at[cand] & (g[cand] > 0.0))
+            s[cand] = yc - xc
+        lam = g + hessp(s)  # the QP's gradient at x + s: the held spots' multipliers
+        release = hold & (lam < -tol)
+        if not release.any():
+            return np.maximum(x + s, lower)
+        hold &= ~release
+    return dense_newton_point(problem, x, d, g, lower)
+
+
+def active_newton(problem, x0: np.ndarray, lower: float | np.ndarray,
+                  max_iter: int | None = None, rtol: float = 1e-10,
+                  budget: SolveBudget | None = None, on_iter=None) -> SolveResult:
+    """Projected Newton with :func:`reduced_newton_point` (see the module docstring).
+
+    Parameters are those of :func:`ipao.optimize.solvers.projected_newton`; ``budget`` stops
+    the solve at its deadline with the current iterate (``message == "budget"``).
+    """
+    return projected_newton(problem, x0, lower, max_iter=max_iter, rtol=rtol, on_iter=on_iter,
+                            newton_point=reduced_newton_point,
+                            expired=None if budget is None else budget.expired)
