@@ -73,8 +73,8 @@ class LayerResult:
     wall_s: float
     solver: str
     rows: np.ndarray | None = None
-    budget_hit: bool = False
     layer_dose0: np.ndarray | None = None
+    budget_hit: bool = False
 
 
 def solve_layer(objset: ObjectiveSet, constant_dose: np.ndarray, stack: PhaseStack,
