@@ -15,21 +15,27 @@ def bench(
     spot_file: Path = typer.Argument(Path("data/P114.h5"), help="Spot-data file with a 4DRO plan (default: P114, the largest)."),
     scenarios: int = typer.Option(2, "--scenarios", "-n", help="IPAO replays whose layer problems are recorded."),
     max_clarabel: int = typer.Option(40, "--max-clarabel", help="Layer problems also solved by Clarabel (slow)."),
+    field_scenarios: int = typer.Option(1, "--field-scenarios", help="IPAO replays with the field horizon (every remaining layer of the field re-optimized) whose problems are recorded and solved by the dense and the active-newton solvers; 0 = skip."),
+    max_field_clarabel: int = typer.Option(6, "--max-field-clarabel", help="Field-horizon problems also solved by Clarabel and OSQP (slow: minutes each on P114)."),
     out: Path = typer.Option(Path("results/bench.json"), "--out", "-o", help="JSON report."),
     config: Path = typer.Option(None, "--config", help="Experiment configuration (default: experiment.toml of --data, else the packaged one)."),
 ) -> None:
     """Time every layer solver on the same recorded IPAO problems, and the scenario replays.
 
     Reports p50/p99/max per-layer solve time, gap and speed-up relative to Clarabel, replay time
-    per scenario against the floor of one pass over the plan's nonzeros, peak memory.
+    per scenario against the floor of one pass over the plan's nonzeros, peak memory; and the
+    same for the field horizon (dense projected Newton against active-newton, Clarabel, OSQP).
     """
     from ipao.bench import format_bench, run_bench, write_bench
     from ipao.core.atomic import check_output_path
 
     if scenarios < 1 or max_clarabel < 1:
         raise IpaoError("--scenarios and --max-clarabel must be >= 1")
+    if not 0 <= field_scenarios <= scenarios or max_field_clarabel < 0:
+        raise IpaoError("--field-scenarios must be in 0..--scenarios and --max-field-clarabel >= 0")
     check_output_path(out, inputs=[spot_file, config], what="--out")
-    rep = run_bench(spot_file, scenarios, max_clarabel, config)
+    rep = run_bench(spot_file, scenarios, max_clarabel, config,
+                    field_scenarios=field_scenarios, max_field_clarabel=max_field_clarabel)
     write_bench(rep, out)
     typer.echo(format_bench(rep))
     typer.echo(f"\nwrote {out}")

@@ -209,7 +209,8 @@ def _portable(path) -> str:
 
 
 def run_bench(spot_file: str | Path, n_scenarios: int = 2, max_clarabel: int = 40,
-              config_file: str | Path | None = None, progress: bool = True) -> dict:
+              config_file: str | Path | None = None, progress: bool = True,
+              field_scenarios: int = 1, max_field_clarabel: int = 6) -> dict:
     """Run the benchmark on one spot-data file with a stored 4DRO plan; returns the report dict."""
     from .core.blas import pin_blas_threads
     from .core.config import default_experiment_path, load_experiment_config
@@ -326,6 +327,9 @@ def run_bench(spot_file: str | Path, n_scenarios: int = 2, max_clarabel: int = 4
         times.append(time.perf_counter() - ts)
     results["newton (study budget)"] = _stats_ms(np.array(times))
     out["layer_solvers"] = results
+    if field_scenarios > 0:
+        out["field_horizon"] = _field_horizon_bench(ctx, scenarios[:field_scenarios], predictor, w,
+                                                    max_field_clarabel, progress)
     # ---- scaling against the physical floor ---------------------------------------------
     bw = memory_bandwidth_gbs(stack)
     out["memory_bandwidth_gbs"] = bw
@@ -364,6 +368,89 @@ def run_bench(spot_file: str | Path, n_scenarios: int = 2, max_clarabel: int = 4
     return out
 
 
+def _field_horizon_bench(ctx, scenarios, predictor, w, max_clarabel: int, progress: bool) -> dict:
+    """Section 1b: the field horizon (every remaining layer of the field re-optimized at each
+    point, issue 23). Its problems are recorded from IPAO replays with that horizon, then solved
+    by the dense projected Newton method and by active-newton (the same iterates, the box QP on
+    the spots that can move), with the study budget and to tolerance; Clarabel and OSQP on a
+    subset in a subprocess. The replay per scenario is set against the one-layer controller's on
+    the same scenarios."""
+    from tqdm import tqdm
+
+    from .optimize.ipao import IpaoSettings, run_ipao
+    from .optimize.layer import solve_layer
+
+    cfg, data, stack, objset = ctx.cfg, ctx.data, ctx.stack, ctx.objset
+    lower = cfg.min_spot_weight_mu
+    settings = IpaoSettings(solver="newton", max_iter=cfg.budgets.ipao_layer_iterations,
+                            lower=lower, predictor=predictor, horizon="field",
+                            record_problems=True)
+    one = IpaoSettings(solver="newton", max_iter=cfg.budgets.ipao_layer_iterations, lower=lower,
+                       predictor=predictor)
+    t_field = t_one = 0.0
+    for sc in tqdm(scenarios, desc="IPAO field-horizon replays", disable=not progress):
+        ta = time.perf_counter()
+        run_ipao(stack, data.spots, objset, w, sc, cfg.timing, settings, ctx.plan_spots["4dro"])
+        tb = time.perf_counter()
+        run_ipao(stack, data.spots, objset, w, sc, cfg.timing, one, ctx.plan_spots["4dro"])
+        t_field += tb - ta
+        t_one += time.perf_counter() - tb
+    problems = settings.problems
+    rep: dict = {"n_problems": len(problems),
+                 "spots": {"min": int(min(p[1].size for p in problems)),
+                           "max": int(max(p[1].size for p in problems))},
+                 "replay_per_scenario_s": t_field / len(scenarios),
+                 "replay_over_one_layer": t_field / t_one if t_one > 0 else float("nan")}
+    solvers: dict[str, dict] = {}
+    objectives: dict[str, np.ndarray] = {}
+    for label, method, budget in (("newton (study budget)", "newton", cfg.budgets.ipao_layer_iterations),
+                                  ("active-newton (study budget)", "active-newton",
+                                   cfg.budgets.ipao_layer_iterations),
+                                  ("newton", "newton", None), ("active-newton", "active-newton", None)):
+        times, objs = [], []
+        for const, spots, phases, x0 in tqdm(problems, desc=f"field horizon {label}",
+                                             disable=not progress):
+            ts = time.perf_counter()
+            res = solve_layer(objset, const, stack, spots, phases, x0, lower, method=method,
+                              max_iter=budget, rtol=1e-9 if budget else 1e-12)
+            times.append(time.perf_counter() - ts)
+            objs.append(res.objective)
+        solvers[label] = {**_stats_ms(np.array(times)), "problems": "all",
+                          "over_window": int(np.sum(np.array(times) > 1.23))}
+        objectives[label] = np.asarray(objs)
+    for label in ("newton (study budget)", "active-newton (study budget)", "active-newton"):
+        ref = objectives["newton"]
+        solvers[label]["gap_vs_dense_max"] = float(np.max((objectives[label] - ref) / np.abs(ref)))
+    for label in ("newton (study budget)", "newton"):
+        solvers[label.replace("newton", "active-newton", 1)]["speedup_vs_dense"] = (
+            solvers[label]["mean_ms"] / solvers[label.replace("newton", "active-newton", 1)]["mean_ms"])
+    rng = np.random.default_rng(1)
+    sub = np.sort(rng.choice(len(problems), min(max_clarabel, len(problems)), replace=False))
+    if sub.size:
+        bounded = [bounded_problem(objset, problems[i][0], stack, *problems[i][1:], lower) for i in sub]
+        try:
+            import osqp  # noqa: F401
+            with_osqp = True
+        except ImportError:
+            with_osqp = False
+        if progress:
+            print(f"Clarabel{' and OSQP' if with_osqp else ''} on {sub.size} field-horizon "
+                  "problems in a subprocess ...", flush=True)
+        child = _in_subprocess(solve_bounded, bounded, with_osqp)
+        del bounded
+        ref = np.asarray(child["clarabel_f"])
+        solvers["clarabel"] = {**_stats_ms(np.array(child["clarabel_s"])), "problems": "subset"}
+        gap = (objectives["active-newton"][sub] - ref) / np.abs(ref)
+        solvers["active-newton"]["gap_vs_clarabel_max"] = float(np.max(gap))
+        if with_osqp:
+            total = np.array(child["osqp_setup_s"]) + np.array(child["osqp_solve_s"])
+            solvers["osqp"] = {**_stats_ms(total), "problems": "subset",
+                               "gap_vs_clarabel_max": float(np.max(
+                                   (np.asarray(child["osqp_f"]) - ref) / np.abs(ref)))}
+    rep["solvers"] = solvers
+    return rep
+
+
 def format_bench(rep: dict) -> str:
     m = rep["machine"]
     lines = [f"ipao bench on {rep['phantom']} ({rep['n_spots']} spots, {rep['nnz_total']:,d} nonzeros) — "
@@ -392,6 +479,15 @@ def format_bench(rep: dict) -> str:
             lines.append(f"    replay {r['nnz']:>11,d} nnz ({r['spots']} spots): "
                          f"{r['replay_ms']:7.1f} ms = {r['ratio_to_floor']:6.2f} x floor "
                          f"({r['floor_ms']:.1f} ms)")
+    fh = rep.get("field_horizon")
+    if fh:
+        lines.append(f"\n  field horizon: {fh['n_problems']} problems ({fh['spots']['min']}-"
+                     f"{fh['spots']['max']} spots); replay {fh['replay_per_scenario_s']:.1f} s per "
+                     f"scenario = {fh['replay_over_one_layer']:.1f} x the one-layer controller's")
+        for name, r in fh["solvers"].items():
+            lines.append(f"    {name:<30s} p50 {r['p50_ms']:8.1f}  p99 {r['p99_ms']:8.1f}  max "
+                         f"{r['max_ms']:8.1f} ms" + (f"  {r['over_window']} over 1230 ms"
+                                                     if "over_window" in r else ""))
     lines.append(f"\n  peak memory {rep['peak_memory_mb']:.0f} MB (solver subprocess "
                  f"{rep.get('solver_subprocess_peak_memory_mb', float('nan')):.0f} MB)")
     return "\n".join(lines)

@@ -181,3 +181,13 @@ def test_retime_rounds_stop_when_no_phase_changes():
         IpaoSettings(retime=4)
     with pytest.raises(IpaoError):
         IpaoSettings(deadline_ms=0.0)
+
+
+def test_the_retime_variant_reaches_the_controller():
+    from ipao.core.config import IpaoVariant, load_ablations
+    from ipao.optimize.ipao import variant_settings
+    base = experiment_ipao_settings(CFG, Predictor("study", 3.7))
+    assert variant_settings(base, IpaoVariant(retime=2), CFG, 3.7).retime == 2
+    ablations = load_ablations()
+    assert ablations["retime"].retime == 3 and ablations["oracle-retime"].predictor == "oracle"
+    assert ablations["oracle-horizon-two-layers"].horizon == "two-layers"

@@ -59,12 +59,23 @@ from ..model.prediction import Predictor
 from .metrics import scenario_metrics
 
 PROBES = ("study", "start-ipro", "start-ipo", "fields-reversed", "one-field")
+#: Controller probes (issue 24, items 2 and 4): the study's start and predictor with another
+#: horizon or with the next layer re-timed; only their plan-level row (the per-layer measures
+#: assume one re-optimized layer per point).
+CONTROLLER_PROBES = {"horizon-two-layers": {"horizon": "two-layers"},
+                     "horizon-field": {"horizon": "field"},
+                     "retime": {"retime": 3},
+                     "horizon-field-retime": {"horizon": "field", "retime": 3},
+                     "oracle": {"predictor": "oracle"},
+                     "oracle-retime": {"predictor": "oracle", "retime": 3},
+                     "oracle-horizon-field": {"predictor": "oracle", "horizon": "field"}}
 
 COLUMNS = ["phantom", "probe", "start", "fields", "ipao_objective", "ipo_objective",
            "objective_ratio", "start_objective", "gap_closed", "ipao_d98", "ipo_d98", "d98_diff", "ipao_d2",
            "ipo_d2", "d2_diff", "layers", "layer_share_median", "layer_share_p95", "field_rest_share_median",
            "plateau_share", "plateau_share_ctv", "ipo_plateau_share_ctv", "at_bound",
-           "ipo_at_bound", "bound_gain", "first_half_mu_ratio", "seconds"]
+           "ipo_at_bound", "bound_gain", "first_half_mu_ratio", "predicted_correct",
+           "predicted_correct_min", "retime_rounds", "solve_ms_p50", "solve_ms_max", "seconds"]
 
 
 @dataclasses.dataclass
@@ -163,9 +174,11 @@ def _reordered(spots: SpotTable, order: list[int]) -> tuple[np.ndarray, SpotTabl
 
 
 def replay_probe(setup: Setup, probe: str, start: str = "4dro", order: list[int] | None = None,
-                 plans: dict | None = None) -> tuple[dict, pd.DataFrame]:
+                 plans: dict | None = None, controller: dict | None = None) -> tuple[dict, pd.DataFrame]:
     """One nominal IPAO replay and its measures; ``plans`` (4dro/ipo weights and spot sets on the
-    grid) replaces the stored ones (the one-field probes)."""
+    grid) replaces the stored ones (the one-field probes); ``controller`` changes the IPAO
+    settings (``horizon``, ``retime``, ``predictor``: :data:`CONTROLLER_PROBES`), and then only
+    the plan-level row is measured."""
     from ..optimize.ipao import experiment_ipao_settings, run_ipao
     from .replay import replay
 
@@ -190,13 +203,21 @@ def replay_probe(setup: Setup, probe: str, start: str = "4dro", order: list[int]
     scen = nominal_scenario(data.mean_period_s, cover, cfg.breathing)
     x_start, g_start = in_order(start)
     settings = experiment_ipao_settings(cfg, setup.predictor)
-    settings = dataclasses.replace(settings, record_problems=True, problems=[])
+    settings = dataclasses.replace(settings, record_problems=controller is None, problems=[])
+    if controller:
+        change = dict(controller)
+        if "predictor" in change:
+            change["predictor"] = dataclasses.replace(setup.predictor, kind=change["predictor"])
+        settings = dataclasses.replace(settings, **change)
     dl = run_ipao(stack, spots, ctx.objset, x_start, scen, cfg.timing, settings, g_start)
     ipao = _metrics(ctx, dl.dose)
     x_ipo, g_ipo = in_order("ipo")
     rep_ipo = replay(stack, spots, x_ipo, scen, cfg.timing, g_ipo)
     ipo = _metrics(ctx, rep_ipo.dose)
     start_m = _metrics(ctx, replay(stack, spots, x_start, scen, cfg.timing, g_start).dose)
+    if controller:
+        return _plan_row(data, probe, start, order, ipao, ipo, start_m, dl, time.perf_counter() - t0), \
+            pd.DataFrame()
 
     # per re-optimized layer: the share of the CTV dose it can change, its plateau, its bound
     g = np.arange(spots.field.size) if g_start is None else g_start
@@ -296,6 +317,29 @@ def replay_probe(setup: Setup, probe: str, start: str = "4dro", order: list[int]
     return row, lay
 
 
+def _plan_row(data, probe, start, order, ipao, ipo, start_m, dl, seconds) -> dict:
+    """The plan-level row of a controller probe (the per-layer measures left empty)."""
+    lay = dl.layers
+    return {"phantom": data.name, "probe": probe, "start": start,
+            "fields": "+".join(str(f) for f in order),
+            "ipao_objective": ipao["objective"], "ipo_objective": ipo["objective"],
+            "objective_ratio": ipao["objective"] / ipo["objective"],
+            "start_objective": start_m["objective"],
+            "gap_closed": ((start_m["objective"] - ipao["objective"])
+                           / (start_m["objective"] - ipo["objective"])
+                           if start_m["objective"] - ipo["objective"] > 1e-12 * ipo["objective"]
+                           else np.nan),
+            "ipao_d98": ipao["d98"], "ipo_d98": ipo["d98"], "d98_diff": ipao["d98"] - ipo["d98"],
+            "ipao_d2": ipao["d2"], "ipo_d2": ipo["d2"], "d2_diff": ipao["d2"] - ipo["d2"],
+            "layers": int(lay["layer"].size),
+            "predicted_correct": float(np.mean(lay["predicted_correct"])),
+            "predicted_correct_min": float(np.min(lay["predicted_correct"])),
+            "retime_rounds": float(np.mean(lay["retime_rounds"])),
+            "solve_ms_p50": float(np.percentile(lay["solve_ms"], 50)),
+            "solve_ms_max": float(np.max(lay["solve_ms"])),
+            "seconds": seconds}
+
+
 def terms_table(setup: Setup) -> pd.DataFrame:
     """Every objective term of the stored plans' nominal replays (the start's distance to IPO)."""
     from .replay import replay
@@ -373,6 +417,8 @@ def run(spot_file: str | Path, out: str | Path, probes=PROBES, config_file=None,
             add(*replay_probe(setup, probe, start=probe.split("-", 1)[1]))
         elif probe == "fields-reversed":
             add(*replay_probe(setup, probe, order=list(range(n_fields))[::-1]))
+        elif probe in CONTROLLER_PROBES:
+            add(*replay_probe(setup, probe, controller=CONTROLLER_PROBES[probe]))
         elif probe == "one-field":
             for f in range(n_fields):
                 t0 = time.perf_counter()
@@ -381,9 +427,10 @@ def run(spot_file: str | Path, out: str | Path, probes=PROBES, config_file=None,
                 row["seconds"] = time.perf_counter() - t0
                 add(row, lay)
         else:
-            raise ValueError(f"unknown probe {probe!r} (known: {', '.join(PROBES)})")
+            raise ValueError(f"unknown probe {probe!r} (known: "
+                             f"{', '.join(PROBES + tuple(CONTROLLER_PROBES))})")
     table = pd.DataFrame(rows).reindex(columns=COLUMNS)
-    lay = pd.concat(layers, ignore_index=True)
+    lay = pd.concat([x for x in layers if len(x)], ignore_index=True)
     out = Path(out)
     lay_out = out.with_name(out.stem + "_layers.csv")
     terms_out = out.with_name(out.stem + "_terms.csv")

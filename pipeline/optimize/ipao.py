@@ -449,7 +449,7 @@ def variant_settings(settings: IpaoSettings, variant, cfg: ExperimentConfig,
                                rest_dose=variant.rest_dose, phase_occupancy=occupancy,
                                first_layer=variant.first_layer,
                                phase_spread=variant.layer_phase_spread,
-                               trust_weight=variant.trust_region)
+                               trust_weight=variant.trust_region, retime=variant.retime)
 
 
 def experiment_ipao_settings(cfg: ExperimentConfig, predictor: Predictor, solver: str = "newton",
