@@ -41,7 +41,7 @@ def report(
     comp = compact_summary(summary_table(load_results(results), cfg.prescription_gy))
     typer.echo("CTV dose, % of prescription (sampled scenarios):\n")
     typer.echo(markdown(comp))
-    diag = nominal_ipao_vs_ipo(load_results(results), cfg.prescription_gy)
+    diag = nominal_ipao_vs_ipo(load_results(results), cfg.prescription_gy, results)
     if len(diag):
         typer.echo("\nIPAO versus IPO in the nominal scenario (CTV, % of prescription):\n")
         typer.echo(markdown(diag, 3))

@@ -6,7 +6,7 @@ import pytest
 
 from ipao.core.errors import IpaoError
 from ipao.evaluate.metrics import metric_columns
-from ipao.report.tables import build_report, load_results
+from ipao.report.tables import build_report, load_results, nominal_ipao_vs_ipo
 
 
 def _fake_results(root, n=40, seed=0):
@@ -82,3 +82,15 @@ def test_nominal_ipao_vs_ipo_diagnostic(tmp_path):
     assert r.d98_diff == pytest.approx(-1.5) and r.d98_rel == pytest.approx(-1.5 / 98.0)
     assert r.ipo_d2 == pytest.approx(105.0) and r.ipao_d2 == pytest.approx(110.0)
     assert r.d2_diff == pytest.approx(5.0) and r.d2_rel == pytest.approx(5.0 / 105.0)
+    assert r.controller == "study"
+    # a horizon variant's nominal replay gets its own row, against the same IPO
+    abl = tmp_path / "ablations" / "PX"
+    abl.mkdir(parents=True)
+    v = df[df.method == "ipao"].copy()
+    v.loc[v.scenario < 0, ["ctv_d98", "ctv_d2"]] = [1.95, 2.15]
+    v.to_csv(abl / "scenarios_horizon-field.csv", index=False)
+    diag = nominal_ipao_vs_ipo(load_results(tmp_path), 2.0, tmp_path)
+    assert list(diag.controller) == ["study", "horizon-field"]
+    h = diag.iloc[1]
+    assert h.ipo_d98 == pytest.approx(98.0) and h.ipao_d98 == pytest.approx(97.5)
+    assert h.d2_diff == pytest.approx(2.5)

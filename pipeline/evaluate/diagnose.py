@@ -430,7 +430,8 @@ def run(spot_file: str | Path, out: str | Path, probes=PROBES, config_file=None,
             raise ValueError(f"unknown probe {probe!r} (known: "
                              f"{', '.join(PROBES + tuple(CONTROLLER_PROBES))})")
     table = pd.DataFrame(rows).reindex(columns=COLUMNS)
-    lay = pd.concat([x for x in layers if len(x)], ignore_index=True)
+    kept = [x for x in layers if len(x)]
+    lay = pd.concat(kept, ignore_index=True) if kept else pd.DataFrame(columns=["phantom"])
     out = Path(out)
     lay_out = out.with_name(out.stem + "_layers.csv")
     terms_out = out.with_name(out.stem + "_terms.csv")

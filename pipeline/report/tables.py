@@ -230,28 +230,51 @@ def _misprediction_table(df: pd.DataFrame, spot_dir: str | Path | None) -> pd.Da
     return out[["phantom", *[c for c in out.columns if c != "phantom"]]]
 
 
-def nominal_ipao_vs_ipo(df: pd.DataFrame, prescription_gy: float) -> pd.DataFrame:
+#: IPAO controller variants whose nominal replay joins the nominal diagnostic (a row per horizon,
+#: re-timing and predictor; issue 24), read from ``ablations/<phantom>/scenarios_<variant>.csv``.
+NOMINAL_CONTROLLERS = ("horizon-two-layers", "horizon-field", "retime", "oracle",
+                       "oracle-horizon-two-layers", "oracle-horizon-field", "oracle-retime")
+
+
+def nominal_ipao_vs_ipo(df: pd.DataFrame, prescription_gy: float,
+                        results_dir: str | Path | None = None) -> pd.DataFrame:
     """The method's own diagnostic (docs/method.md §9): IPAO against IPO in the nominal scenario.
 
     Sequential per-layer optimization (IPAO, study predictor) should lose almost nothing against
-    co-optimizing all layers (IPO) when the breathing is the nominal one. Per phantom: CTV D98
-    and D2 of both, % of prescription; ``*_diff`` = IPAO - IPO in points of % prescription;
-    ``*_rel`` = (IPAO - IPO) / IPO. Phantoms without both nominal rows are left out.
+    co-optimizing all layers (IPO) when the breathing is the nominal one. Per phantom and IPAO
+    controller (``study``, and every variant of :data:`NOMINAL_CONTROLLERS` with a run under
+    ``results_dir/ablations``): CTV D98 and D2 of both, % of prescription; ``*_diff`` = IPAO -
+    IPO in points of % prescription; ``*_rel`` = (IPAO - IPO) / IPO. Phantoms without both
+    nominal rows are left out.
     """
     nom = df[(df["scenario"] < 0) & df["label"].isin(["ipo", "ipao"])]
     rows = []
+
+    def row_of(phantom, controller, ipo_row, ipao_row):
+        row = {"phantom": phantom, "controller": controller}
+        for metric, name in (("ctv_d98", "d98"), ("ctv_d2", "d2")):
+            ipo = 100.0 * float(ipo_row[metric]) / prescription_gy
+            ipao = 100.0 * float(ipao_row[metric]) / prescription_gy
+            row.update({f"ipo_{name}": ipo, f"ipao_{name}": ipao, f"{name}_diff": ipao - ipo,
+                        f"{name}_rel": (ipao - ipo) / ipo if ipo else np.nan})
+        return row
+
     for phantom, grp in nom.groupby("phantom", sort=True):
         by = grp.set_index("label")
         if not {"ipo", "ipao"} <= set(by.index):
             continue
-        row = {"phantom": phantom}
-        for metric, name in (("ctv_d98", "d98"), ("ctv_d2", "d2")):
-            ipo = 100.0 * float(by.loc["ipo", metric]) / prescription_gy
-            ipao = 100.0 * float(by.loc["ipao", metric]) / prescription_gy
-            row.update({f"ipo_{name}": ipo, f"ipao_{name}": ipao, f"{name}_diff": ipao - ipo,
-                        f"{name}_rel": (ipao - ipo) / ipo if ipo else np.nan})
-        rows.append(row)
-    cols = ["phantom"] + [f"{k}_{n}" for n in ("d98", "d2") for k in ("ipo", "ipao")] \
+        rows.append(row_of(phantom, "study", by.loc["ipo"], by.loc["ipao"]))
+        if results_dir is None:
+            continue
+        for variant in NOMINAL_CONTROLLERS:
+            f = Path(results_dir) / "ablations" / str(phantom) / f"scenarios_{variant}.csv"
+            if not f.exists():
+                continue
+            v = read_table(f, {"scenario", "method", "ctv_d98", "ctv_d2"})
+            v = v[(v["scenario"] < 0) & (v["method"] == "ipao")]
+            if len(v):
+                rows.append(row_of(phantom, variant, by.loc["ipo"], v.iloc[0]))
+    cols = ["phantom", "controller"] + [f"{k}_{n}" for n in ("d98", "d2") for k in ("ipo", "ipao")] \
         + [f"{n}_{k}" for n in ("d98", "d2") for k in ("diff", "rel")]
     return pd.DataFrame(rows, columns=cols)
 
@@ -277,7 +300,7 @@ def build_report(results_dir: str | Path, prescription_gy: float = 2.0, figures:
     write_frame_atomic(files["summary"], comp)
     files["delivery_time"] = results_dir / "delivery_time.csv"
     write_frame_atomic(files["delivery_time"], delivery_table(df))
-    diag = nominal_ipao_vs_ipo(df, prescription_gy)
+    diag = nominal_ipao_vs_ipo(df, prescription_gy, results_dir)
     if len(diag):
         files["nominal_ipao_vs_ipo"] = results_dir / "nominal_ipao_vs_ipo.csv"
         write_frame_atomic(files["nominal_ipao_vs_ipo"], diag)
