@@ -191,3 +191,54 @@ def test_the_retime_variant_reaches_the_controller():
     ablations = load_ablations()
     assert ablations["retime"].retime == 3 and ablations["oracle-retime"].predictor == "oracle"
     assert ablations["oracle-horizon-two-layers"].horizon == "two-layers"
+
+
+def test_expected_stack_is_the_occupancy_weighted_sum_of_the_phases():
+    from ipao.dose.products import expected_stack
+    data = make_spot_data(n_spots_per_layer=8, n_layers=2, seed=9)
+    stack = PhaseStack(data.dose_influence)
+    occ = np.random.default_rng(0).dirichlet(np.ones(10))
+    exp = expected_stack(stack, occ)
+    dense = sum(w * m.toarray() for w, m in zip(occ, data.dose_influence, strict=True))
+    np.testing.assert_allclose(exp.phase_matrix(0).toarray(), dense, rtol=1e-6, atol=1e-9)
+    assert expected_stack(stack, occ) is exp  # built once per stack and belief
+
+
+def test_merged_columns_are_the_columns_of_both_stacks():
+    from ipao.dose.products import expected_stack
+    from ipao.optimize.layer_problem import merged_columns
+    data = make_spot_data(n_spots_per_layer=8, n_layers=3, seed=10)
+    stack = PhaseStack(data.dose_influence)
+    exp = expected_stack(stack, np.full(10, 0.1))
+    a, b = np.arange(0, 8), np.arange(8, 24)
+    ph = np.arange(8) % 10
+    rows, ptr, idx, val = merged_columns([(stack, a, ph), (exp, b, 0)])
+    import scipy.sparse as sps
+    M = sps.csr_array((val, idx, ptr), shape=(rows.size, 24)).toarray()
+    full = np.zeros((stack.n_vox, 24))
+    for j, k in enumerate(a):
+        full[:, j] = data.dose_influence[ph[j]].toarray()[:, k]
+    full[:, 8:] = exp.phase_matrix(0).toarray()[:, b]
+    np.testing.assert_array_equal(rows, np.flatnonzero(np.any(full != 0, axis=1)))
+    np.testing.assert_allclose(M, full[rows], rtol=1e-7)
+    assert np.all(np.diff(idx[ptr[0]:ptr[1]]) > 0)  # columns sorted within a row
+
+
+def test_the_in_horizon_expectation_is_the_prediction_without_motion():
+    """Where every phase has the same dose, the expected later layers are the predicted ones;
+    with motion it is another controller."""
+    from ipao.optimize.ipao import phase_occupancy
+    data, stack, objset, w, scen = _controller_setup()
+    occ = phase_occupancy(CFG.breathing, data.mean_period_s)
+    base = dataclasses.replace(experiment_ipao_settings(CFG, Predictor("study", data.mean_period_s)),
+                               horizon="field", max_iter=None, rtol=1e-14, phase_occupancy=occ)
+    moving = [run_ipao(stack, data.spots, objset, w, scen, CFG.timing,
+                       dataclasses.replace(base, in_horizon=k)) for k in ("predicted", "expected")]
+    assert not np.allclose(moving[0].weights, moving[1].weights)
+    static = [data.dose_influence[0].copy() for _ in range(10)]
+    st = PhaseStack(static)
+    still = [run_ipao(st, data.spots, objset, w, scen, CFG.timing,
+                      dataclasses.replace(base, in_horizon=k)) for k in ("predicted", "expected")]
+    np.testing.assert_allclose(still[1].dose, still[0].dose, rtol=1e-6, atol=1e-8)
+    with pytest.raises(IpaoError):
+        IpaoSettings(in_horizon="expected")  # needs the occupancy

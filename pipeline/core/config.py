@@ -628,6 +628,8 @@ class IpaoVariant:
     trust_region: float = field(default=0.0, metadata=check(
         0.0, 1e6, doc="unitless weight kappa of a proximal trust region around the layer's "
                       "weights before the re-optimization; 0 = none"))
+    in_horizon: str = field(default="predicted", metadata=check(
+        choices=("predicted", "expected"), doc="phases of the horizon's layers after the next one"))
     retime: int = field(default=0, metadata=check(
         0, 3, doc="re-timing rounds of the next layer: re-predict its phases from the times of "
                   "its new weights and solve again while a phase changes; 0 = none"))

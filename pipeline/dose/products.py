@@ -348,3 +348,32 @@ def layer_matrix(stack: PhaseStack, spots: np.ndarray, phases: np.ndarray):
     mark = np.zeros(stack.n_vox, dtype=np.int32)
     return _layer_csr(stack.data, stack.indices, stack.indptr,
                       np.ascontiguousarray(cols, dtype=np.int64), mark)
+
+
+def expected_stack(stack: PhaseStack, occupancy: np.ndarray) -> PhaseStack:
+    """A one-phase stack of the phase-averaged matrix ``sum_s occupancy_s P^s`` (float32).
+
+    Column k is spot k's expected dose-influence when its phase is unknown and each phase is as
+    likely as the fraction of breathing time spent in it: the controller's belief about a spot
+    far ahead (docs/method.md §7.5.1, the in-horizon expectation). Built once per stack and
+    occupancy and kept on the stack (:meth:`PhaseStack` attribute ``_expected``): one pass over
+    every phase's nonzeros, and about 1.3 phases' worth of memory (the union of the phases' rows).
+    """
+    occupancy = np.asarray(occupancy, dtype=np.float64)
+    key = occupancy.tobytes()
+    cache = getattr(stack, "_expected", None)
+    if cache is None:
+        cache = stack._expected = {}
+    if key not in cache:
+        total = None
+        for phase, share in enumerate(occupancy):
+            if share > 0.0:
+                term = stack.phase_matrix(phase).astype(np.float64) * share
+                total = term if total is None else total + term
+        total = sp.csc_array(total)
+        total.sort_indices()
+        cache.clear()  # one belief per stack: the last one asked for
+        cache[key] = PhaseStack([sp.csc_array((total.data.astype(np.float32), total.indices,
+                                               total.indptr), shape=total.shape)])
+    return cache[key]
+

@@ -16,7 +16,7 @@ import numpy as np
 from ..core.config import DeliveryTimeModel, ExperimentConfig
 from ..core.errors import IpaoError
 from ..core.store import SpotTable
-from ..dose.products import PhaseStack
+from ..dose.products import PhaseStack, expected_stack
 from ..model.delivery import (
     Delivery,
     SpotTiming,
@@ -30,6 +30,7 @@ from ..model.motion import N_PHASES, BreathingScenario, FieldBreathing
 from ..model.prediction import Predictor
 from .active_newton import SolveBudget
 from .layer import solve_layer
+from .layer_problem import merged_columns
 
 HORIZONS = ("layer", "two-layers", "field")
 #: How the controller times the spots it plans for under delivery-time uncertainty
@@ -37,6 +38,9 @@ HORIZONS = ("layer", "two-layers", "field")
 #: true start of the next layer, measured when its energy switch ends.
 CLOCKS = ("nominal", "retime")
 REST_DOSE = ("predicted", "occupancy")
+#: Phases of the horizon's later layers (after the next one): their predicted phases, or the
+#: expectation over the phases (phase-occupancy weighted, docs/method.md §7.5.1).
+IN_HORIZON = ("predicted", "expected")
 
 
 @dataclass
@@ -94,6 +98,11 @@ class IpaoSettings:
         (prediction, rest dose, solve): no Newton iteration starts after it and the last
         iterate is delivered. None = none (the study's; solve times are recorded instead, so
         that results do not depend on the machine's speed or load).
+    in_horizon : ``"predicted"`` | ``"expected"``
+        How the layers of a multi-layer horizon after the next one are planned: in their
+        predicted phases (as the next layer), or on their expected dose over the phases,
+        weighted by ``phase_occupancy`` (the next layer keeps its predicted phases), so that
+        phase guesses many seconds ahead do not steer the layer about to be delivered.
     retime : int
         Re-timing rounds of the next layer (docs/method.md §7.5): after the solve, recompute the
         layer's spot times from the new weights, re-predict their phases and, if a phase
@@ -117,6 +126,7 @@ class IpaoSettings:
     horizon_solver: str = "active-newton"
     deadline_ms: float | None = None
     retime: int = 0
+    in_horizon: str = "predicted"
     record_problems: bool = False
     problems: list = field(default_factory=list)
 
@@ -131,6 +141,10 @@ class IpaoSettings:
             raise IpaoError(f"unknown IPAO clock '{self.clock}' (known: {', '.join(CLOCKS)})")
         if self.rest_dose == "occupancy" and self.phase_occupancy is None:
             raise IpaoError("rest_dose = 'occupancy' needs the phase occupancy")
+        if self.in_horizon not in IN_HORIZON:
+            raise IpaoError(f"unknown in_horizon '{self.in_horizon}' (known: {', '.join(IN_HORIZON)})")
+        if self.in_horizon == "expected" and self.phase_occupancy is None:
+            raise IpaoError("in_horizon = 'expected' needs the phase occupancy")
         if not 0 <= int(self.retime) <= 3:
             raise IpaoError(f"retime must be 0-3 rounds (got {self.retime})")
         if self.deadline_ms is not None and not self.deadline_ms > 0.0:
@@ -224,6 +238,11 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
                            "phase_off_3plus", "wrong_half", "solve_ms", "deadline_hit",
                            "retime_rounds")}
     solver = settings.plan_solver
+    expected = None
+    if settings.in_horizon == "expected" and settings.horizon != "layer":
+        if settings.record_problems:
+            raise IpaoError("record_problems does not record the in-horizon expectation")
+        expected = expected_stack(stack, settings.phase_occupancy)
     t_next = 0.0  # start time of the next layer's first spot in its field
     t_next_planned = 0.0  # the same as the controller expects it (differs with true timing)
     predicted_dose = None
@@ -270,6 +289,11 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
                 layer_in_constant = False
                 stop = _horizon_stop(slices, li, spots.field, settings.horizon)
                 plan_idx = np.arange(sl.start, stop)
+
+                def horizon_columns(layer_phases, plan_idx=plan_idx, m=m):
+                    # the next layer in its predicted phases, the rest of the horizon expected
+                    return merged_columns([(stack, g[plan_idx[:m]], layer_phases),
+                                           (expected, g[plan_idx[m:]], 0)])
                 h = stop - sl.start
                 beyond = rest[h:]
                 if settings.rest_dose == "predicted":
@@ -291,11 +315,13 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
                     constant = delivered + occupancy_rest
             x_before = x[plan_idx].copy()
             t0 = time.perf_counter()
+            columns = (horizon_columns(s_pred[:m]) if expected is not None and plan_idx.size > m
+                       else None)
             res = solve_layer(objset, constant, stack, g[plan_idx], s_pred[:plan_idx.size], x[plan_idx],
                               settings.lower, method=solver, max_iter=settings.max_iter,
                               rtol=settings.rtol, layer_in_constant=layer_in_constant,
                               phase_spread=settings.phase_spread,
-                              trust_weight=settings.trust_weight, budget=budget)
+                              trust_weight=settings.trust_weight, budget=budget, columns=columns)
             rounds = 0
             while rounds < settings.retime and not (budget is not None and budget.expired()):
                 # the new weights move the layer's own spot times: re-predict and, if a phase
@@ -308,11 +334,14 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
                     break
                 rounds += 1
                 s_pred[:m] = s_new[:m]  # only the next layer is re-timed
+                columns = (horizon_columns(s_pred[:m]) if expected is not None and plan_idx.size > m
+                           else None)
                 res = solve_layer(objset, constant, stack, g[plan_idx], s_pred[:plan_idx.size],
                                   x_try[plan_idx], settings.lower, method=solver,
                                   max_iter=settings.max_iter, rtol=settings.rtol,
                                   phase_spread=settings.phase_spread,
-                                  trust_weight=settings.trust_weight, budget=budget)
+                                  trust_weight=settings.trust_weight, budget=budget,
+                                  columns=columns)
             wall = time.perf_counter() - t0
             if layer_in_constant:
                 # the layer leaves the prediction: it is delivered next
@@ -444,12 +473,13 @@ def variant_settings(settings: IpaoSettings, variant, cfg: ExperimentConfig,
     elif variant.layer_iterations > 0:
         max_iter = variant.layer_iterations
     occupancy = (phase_occupancy(cfg.breathing, mean_period_s)
-                 if variant.rest_dose == "occupancy" else None)
+                 if variant.rest_dose == "occupancy" or variant.in_horizon == "expected" else None)
     return dataclasses.replace(settings, max_iter=max_iter, horizon=variant.horizon,
                                rest_dose=variant.rest_dose, phase_occupancy=occupancy,
                                first_layer=variant.first_layer,
                                phase_spread=variant.layer_phase_spread,
-                               trust_weight=variant.trust_region, retime=variant.retime)
+                               trust_weight=variant.trust_region, retime=variant.retime,
+                               in_horizon=variant.in_horizon)
 
 
 def experiment_ipao_settings(cfg: ExperimentConfig, predictor: Predictor, solver: str = "newton",

@@ -82,7 +82,7 @@ def solve_layer(objset: ObjectiveSet, constant_dose: np.ndarray, stack: PhaseSta
                 lower: float, method: str = "newton", max_iter: int | None = None,
                 rtol: float | None = 1e-10, layer_in_constant: bool = False,
                 phase_spread: float = 0.0, trust_weight: float = 0.0,
-                budget: SolveBudget | None = None) -> LayerResult:
+                budget: SolveBudget | None = None, columns: tuple | None = None) -> LayerResult:
     """Minimise the objective over one layer's weights with the rest of the dose fixed.
 
     Parameters
@@ -120,13 +120,16 @@ def solve_layer(objset: ObjectiveSet, constant_dose: np.ndarray, stack: PhaseSta
         Deadline of the ``"newton"`` and ``"active-newton"`` solves (the extraction of the
         columns counts towards it): no Newton iteration starts after it, the last iterate is
         returned.
+    columns : tuple, optional
+        The spots' columns already extracted (:func:`ipao.optimize.layer_problem.merged_columns`:
+        the in-horizon expectation); ``layer_phases`` then only labels them.
     """
     if method not in LAYER_METHODS:
         raise IpaoError(f"unknown layer solver '{method}' (known: {', '.join(LAYER_METHODS)})")
     t0 = time.perf_counter()
     rtol = 1e-10 if rtol is None else rtol
     x0 = np.asarray(x0, dtype=np.float64)
-    if method == "clarabel" and (phase_spread > 0.0 or trust_weight > 0.0):
+    if method == "clarabel" and (phase_spread > 0.0 or trust_weight > 0.0 or columns is not None):
         raise IpaoError("the clarabel layer solver has no robust-layer or trust-region form")
     if method == "clarabel":
         from .reference import solve_layer_exact
@@ -136,7 +139,7 @@ def solve_layer(objset: ObjectiveSet, constant_dose: np.ndarray, stack: PhaseSta
         x, f = solve_layer_exact(objset, constant_dose, stack, layer_spots, layer_phases, lower)
         return LayerResult(x, f, 0, time.perf_counter() - t0, "clarabel")
     prob = LayerProblem(objset, constant_dose, stack, layer_spots, layer_phases,
-                        layer_in_constant=x0 if layer_in_constant else None)
+                        layer_in_constant=x0 if layer_in_constant else None, columns=columns)
     if phase_spread > 0.0 or trust_weight > 0.0:
         if method == "active-newton":
             raise IpaoError("the active-newton layer solver has no robust-layer or trust-region form")

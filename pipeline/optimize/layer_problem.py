@@ -116,6 +116,34 @@ def _rows_gram_sub(indptr, indices, data, rows, h, colpos, U):
             U[b, a] = U[a, b]
 
 
+def merged_columns(parts: list) -> tuple:
+    """The columns of several stacks on the union of the rows they touch, as
+    :func:`ipao.dose.products.layer_matrix` gives them for one: ``rows, rptr, ridx, rdata``.
+
+    ``parts`` is a list of ``(stack, spots, phases)``; the columns are numbered in that order.
+    Used by the in-horizon expectation: the next layer in its predicted phases from the phase
+    stack, the later layers of the horizon from the expected stack
+    (:func:`ipao.dose.products.expected_stack`)."""
+    pieces = [(layer_matrix(st, np.asarray(s_, dtype=np.int64), ph), len(s_))
+              for st, s_, ph in parts if len(s_)]
+    if len(pieces) == 1:
+        return pieces[0][0]
+    rows_all = np.unique(np.concatenate([p[0][0] for p in pieces]))
+    r_list, c_list, d_list = [], [], []
+    offset = 0
+    for (rows, ptr, idx, data), m in pieces:
+        local = np.searchsorted(rows_all, rows)
+        r_list.append(np.repeat(local, np.diff(ptr)))
+        c_list.append(idx.astype(np.int64) + offset)
+        d_list.append(data)
+        offset += m
+    M = sp.coo_array((np.concatenate(d_list), (np.concatenate(r_list), np.concatenate(c_list))),
+                     shape=(rows_all.size, offset)).tocsr()
+    M.sort_indices()
+    return (rows_all, M.indptr.astype(np.int64), M.indices.astype(np.int32),
+            M.data.astype(np.float32))
+
+
 class LayerProblem:
     """One energy layer's weights with the rest of the dose held constant (IPAO subproblem).
 
@@ -146,10 +174,12 @@ class LayerProblem:
     """
 
     def __init__(self, objset: ObjectiveSet, constant_dose: np.ndarray, stack: PhaseStack,
-                 spots: np.ndarray, phases: np.ndarray, layer_in_constant: np.ndarray | None = None):
+                 spots: np.ndarray, phases: np.ndarray, layer_in_constant: np.ndarray | None = None,
+                 columns: tuple | None = None):
         self.spots = np.asarray(spots, dtype=np.int64)
         self.phases = np.broadcast_to(np.asarray(phases, dtype=np.int64), self.spots.shape)
-        rows, *arrays = layer_matrix(stack, self.spots, self.phases)
+        # ``columns``: the spots' columns already extracted (:func:`merged_columns`)
+        rows, *arrays = layer_matrix(stack, self.spots, self.phases) if columns is None else columns
         self._csr = tuple(arrays)
         self.rows = rows
         self.n = self.spots.size
