@@ -3,6 +3,12 @@
 At each re-optimization point (after the last spot of a layer, before the next) the controller
 re-plans the next layer's weights from the dose delivered so far and a prediction of the
 breathing, then the layer is delivered with the new weights at true times and true phases.
+
+The loop (:func:`_run`) composes its choices instead of branching on them: the horizon
+(:func:`_horizon_stop`), the dose held constant beyond it (:mod:`ipao.optimize.rest_dose`), the
+phases the horizon is planned in (:class:`HorizonColumns`: predicted, or expected after the next
+layer), the solver and its deadline (:attr:`IpaoSettings.plan_solver`,
+:class:`ipao.optimize.active_newton.SolveBudget`) and the re-timing rounds of the next layer.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from ..model.prediction import Predictor
 from .active_newton import SolveBudget
 from .layer import solve_layer
 from .layer_problem import merged_columns
+from .rest_dose import IncrementalPredictedRest, OccupancyRest, PredictedRest
 
 HORIZONS = ("layer", "two-layers", "field")
 #: How the controller times the spots it plans for under delivery-time uncertainty
@@ -243,12 +250,15 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
         if settings.record_problems:
             raise IpaoError("record_problems does not record the in-horizon expectation")
         expected = expected_stack(stack, settings.phase_occupancy)
+    # the dose held constant at each point (delivered + a model of the spots beyond the horizon)
+    if settings.study_controller and settings.incremental:
+        rest_model = IncrementalPredictedRest(stack, g)
+    elif settings.rest_dose == "predicted":
+        rest_model = PredictedRest(stack, g)
+    else:
+        rest_model = OccupancyRest(stack, g, settings.phase_occupancy)
     t_next = 0.0  # start time of the next layer's first spot in its field
     t_next_planned = 0.0  # the same as the controller expects it (differs with true timing)
-    predicted_dose = None
-    predicted_phase = None
-    occupancy_rest = None  # expected dose of the spots beyond the horizon (rest_dose="occupancy")
-    occupancy_from = 0     # first spot still counted in occupancy_rest
     for li, sl in enumerate(slices):
         f = int(spots.field[sl.start])
         if li > 0 and spots.field[sl.start] != spots.field[sl.start - 1]:
@@ -266,66 +276,26 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
             observed = predictor.observe(scenario, f, now, field_end)
             s_pred = predictor.predict(observed, spots.field[rest], t_pred)
             m = sl.stop - sl.start
-            layer_idx = np.arange(sl.start, sl.stop)
-            if settings.study_controller and settings.incremental:
-                # keep the predicted dose of all undelivered spots and update only the spots
-                # whose predicted phase changed since the last re-optimization point
-                if predicted_dose is None:
-                    predicted_phase = np.full(n, -1, dtype=np.int8)
-                    predicted_dose = stack.dose(s_pred, x[rest], spots=g[rest])
-                else:
-                    old = predicted_phase[rest]
-                    moved = np.flatnonzero(old != s_pred)
-                    if moved.size:
-                        idx = rest[moved]
-                        stack.dose(old[moved], -x[idx], spots=g[idx], out=predicted_dose)
-                        stack.dose(s_pred[moved], x[idx], spots=g[idx], out=predicted_dose)
-                predicted_phase[rest] = s_pred
-                # still includes the layer at x[sl]: solve_layer takes it out on its own rows
-                constant = delivered + predicted_dose
-                plan_idx = layer_idx
-                layer_in_constant = True
-            else:
-                layer_in_constant = False
-                stop = _horizon_stop(slices, li, spots.field, settings.horizon)
-                plan_idx = np.arange(sl.start, stop)
-
-                def horizon_columns(layer_phases, plan_idx=plan_idx, m=m):
-                    # the next layer in its predicted phases, the rest of the horizon expected
-                    return merged_columns([(stack, g[plan_idx[:m]], layer_phases),
-                                           (expected, g[plan_idx[m:]], 0)])
-                h = stop - sl.start
-                beyond = rest[h:]
-                if settings.rest_dose == "predicted":
-                    constant = delivered.copy()  # delivered so far + predicted dose beyond the horizon
-                    if beyond.size:
-                        stack.dose(s_pred[h:], x[beyond], spots=g[beyond], out=constant)
-                else:
-                    if occupancy_rest is None:
-                        every = np.arange(sl.start, n)
-                        occupancy_rest = _occupancy_dose(stack, x[every], g[every],
-                                                         settings.phase_occupancy)
-                    # spots entering the horizon leave the expected rest dose, at the weights
-                    # they were added with (beyond the horizon, weights never change)
-                    entering = np.arange(max(sl.start, occupancy_from), stop)
-                    if entering.size:
-                        _occupancy_dose(stack, -x[entering], g[entering], settings.phase_occupancy,
-                                        out=occupancy_rest)
-                        occupancy_from = stop
-                    constant = delivered + occupancy_rest
+            plan_idx = np.arange(sl.start, _horizon_stop(slices, li, spots.field, settings.horizon))
+            constant = rest_model.constant(delivered, x, rest, s_pred, plan_idx)
+            columns = HorizonColumns(stack, expected, g[plan_idx], m)
             x_before = x[plan_idx].copy()
             t0 = time.perf_counter()
-            columns = (horizon_columns(s_pred[:m]) if expected is not None and plan_idx.size > m
-                       else None)
-            res = solve_layer(objset, constant, stack, g[plan_idx], s_pred[:plan_idx.size], x[plan_idx],
-                              settings.lower, method=solver, max_iter=settings.max_iter,
-                              rtol=settings.rtol, layer_in_constant=layer_in_constant,
-                              phase_spread=settings.phase_spread,
-                              trust_weight=settings.trust_weight, budget=budget, columns=columns)
+
+            def solve(x_start, s_plan, plan_idx=plan_idx, constant=constant, columns=columns,
+                      budget=budget, m=m):
+                return solve_layer(objset, constant, stack, g[plan_idx], s_plan, x_start,
+                                   settings.lower, method=solver, max_iter=settings.max_iter,
+                                   rtol=settings.rtol, layer_in_constant=rest_model.layer_in_constant,
+                                   phase_spread=settings.phase_spread,
+                                   trust_weight=settings.trust_weight, budget=budget,
+                                   columns=columns(s_plan[:m]))
+
+            res = solve(x[plan_idx], s_pred[:plan_idx.size])
             rounds = 0
             while rounds < settings.retime and not (budget is not None and budget.expired()):
                 # the new weights move the layer's own spot times: re-predict and, if a phase
-                # changed, solve again from the new weights
+                # changed, solve again from the new weights (only the next layer is re-timed)
                 x_try = x.copy()
                 x_try[plan_idx] = np.maximum(res.x, settings.lower)
                 s_new = predictor.predict(observed, spots.field[rest],
@@ -333,25 +303,14 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
                 if np.array_equal(s_new[:m], s_pred[:m]):
                     break
                 rounds += 1
-                s_pred[:m] = s_new[:m]  # only the next layer is re-timed
-                columns = (horizon_columns(s_pred[:m]) if expected is not None and plan_idx.size > m
-                           else None)
-                res = solve_layer(objset, constant, stack, g[plan_idx], s_pred[:plan_idx.size],
-                                  x_try[plan_idx], settings.lower, method=solver,
-                                  max_iter=settings.max_iter, rtol=settings.rtol,
-                                  phase_spread=settings.phase_spread,
-                                  trust_weight=settings.trust_weight, budget=budget,
-                                  columns=columns)
+                s_pred[:m] = s_new[:m]
+                res = solve(x_try[plan_idx], s_pred[:plan_idx.size])
             wall = time.perf_counter() - t0
-            if layer_in_constant:
-                # the layer leaves the prediction: it is delivered next
-                if res.layer_dose0 is not None:
-                    predicted_dose[res.rows] -= res.layer_dose0
-                else:
-                    stack.dose(s_pred[:m], -x[sl], spots=g[layer_idx], out=predicted_dose)
+            rest_model.after_solve(res, x, sl, s_pred[:m])
             if settings.record_problems:
-                if layer_in_constant:  # record the constant without the layer
-                    constant = stack.dose(s_pred[:m], -x[sl], spots=g[layer_idx], out=constant.copy())
+                if rest_model.layer_in_constant:  # record the constant without the layer
+                    constant = stack.dose(s_pred[:m], -x[sl], spots=g[sl.start:sl.stop],
+                                          out=constant.copy())
                 settings.problems.append((constant, g[plan_idx], s_pred[:plan_idx.size].copy(), x_before))
             x[plan_idx] = np.maximum(res.x, settings.lower)
             change = float(np.abs(x[sl] - x_before[:m]).sum() / max(x_before[:m].sum(), 1e-300))
@@ -425,16 +384,20 @@ def phase_occupancy(breathing, mean_period_s: float, samples: int = 20000) -> np
     return occ / occ.sum()
 
 
-def _occupancy_dose(stack: PhaseStack, weights: np.ndarray, columns: np.ndarray,
-                    occupancy: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """``out += sum_s occupancy_s sum_k p_k^s weights_k`` over the stack's ``columns``: the
-    phase-averaged dose, Gy."""
-    if out is None:
-        out = np.zeros(stack.n_vox)
-    for s, share in enumerate(occupancy):
-        if share > 0.0:
-            stack.dose(s, share * weights, spots=columns, out=out)
-    return out
+class HorizonColumns:
+    """The horizon's columns for its solve: ``None`` (the solver extracts every spot in its
+    predicted phase) or, with the in-horizon expectation, the next layer's ``m`` spots in their
+    predicted phases and the later ones from the expected stack
+    (:func:`ipao.optimize.layer_problem.merged_columns`)."""
+
+    def __init__(self, stack: PhaseStack, expected: PhaseStack | None, columns: np.ndarray, m: int):
+        self.stack, self.expected, self.columns, self.m = stack, expected, columns, m
+
+    def __call__(self, layer_phases: np.ndarray) -> tuple | None:
+        if self.expected is None or self.columns.size <= self.m:
+            return None
+        return merged_columns([(self.stack, self.columns[:self.m], layer_phases),
+                               (self.expected, self.columns[self.m:], 0)])
 
 
 def _horizon_stop(slices: list[slice], li: int, field: np.ndarray, horizon: str) -> int:
