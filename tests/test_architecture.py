@@ -24,9 +24,7 @@ MAX_LINES = 600
 SIZE_MARKER = "Size:"
 #: Modules over the limit left alone while another change rewrites them (module -> why). Each
 #: entry must still be needed: the test fails once the module is short or gives its reason.
-PENDING_SIZE = {
-    "ipao.optimize.solvers": "the solver rewrite in progress splits it (issue 27)",
-}
+PENDING_SIZE: dict[str, str] = {}
 #: (importer, imported): the first may not import the second, directly or through a submodule.
 BOUNDARIES = [
     # the configuration and the store share the contract's numbers through core.schema

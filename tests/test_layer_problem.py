@@ -7,11 +7,11 @@ import pytest
 from ipao.core.config import load_experiment_config
 from ipao.core.errors import IpaoError
 from ipao.dose.products import PhaseStack
+from ipao.optimize.box_qp import _pdas, _primal_active_set, box_qp
 from ipao.optimize.layer import solve_layer
 from ipao.optimize.layer_problem import LayerProblem
 from ipao.optimize.objectives import ObjectiveSet
 from ipao.optimize.problem import FixedPhaseProblem
-from ipao.optimize.solvers import _pdas, _primal_active_set, box_qp
 from synthetic import make_spot_data
 
 LOWER = 0.02

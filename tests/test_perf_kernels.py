@@ -12,11 +12,11 @@ import pytest
 
 from ipao.core.config import load_experiment_config
 from ipao.dose.products import PhaseStack, layer_matrix
+from ipao.optimize.box_qp import _pdas, _pdas_kernel
 from ipao.optimize.layer import solve_layer
 from ipao.optimize.layer_problem import LayerProblem
 from ipao.optimize.objectives import ObjectiveSet
 from ipao.optimize.problem import PowerMean, RobustRows, ScenarioSet
-from ipao.optimize.solvers import _pdas, _pdas_kernel
 from synthetic import make_spot_data
 
 LOWER = 0.02

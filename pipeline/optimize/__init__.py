@@ -15,8 +15,12 @@ Modules (import them directly; this package imports nothing on its own):
   plans (:class:`FixedPhaseProblem`, :class:`ScenarioSet`, aggregators);
 * :mod:`ipao.optimize.layer_problem` — the IPAO re-optimization problem over the spots of a
   horizon with the rest of the dose constant (:class:`LayerProblem`), its chain rule;
-* :mod:`ipao.optimize.solvers` — L-BFGS-B with a relative stopping test, projected Newton with an
-  exact box QP;
+* :mod:`ipao.optimize.solvers` — L-BFGS-B with a relative stopping test, projected Newton;
+* :mod:`ipao.optimize.box_qp` — the exact box QP of the Newton steps (primal-dual and primal
+  active-set methods);
+* :mod:`ipao.optimize.active_newton` — projected Newton for horizons of many layers (the box QP
+  on the spots that can still move), anytime under a deadline;
+* :mod:`ipao.optimize.rest_dose` — the dose the IPAO controller holds constant beyond the horizon;
 * :mod:`ipao.optimize.fourdro`, :mod:`ipao.optimize.ipo`, :mod:`ipao.optimize.ipro` — the methods;
 * :mod:`ipao.optimize.layer` — :func:`solve_layer`, the IPAO per-layer subproblem;
 * :mod:`ipao.optimize.reference` — cvxpy + Clarabel exact models (small instances);

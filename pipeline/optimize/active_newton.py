@@ -10,7 +10,7 @@ KKT conditions, so it can be found on a small candidate set:
 1. split the spots into ``Z``, held at the bound (at l with the gradient pushing outward, or
    predicted to reach l by the diagonal Newton step ``x - g / H_ii <= l``), and the candidates
    ``C``;
-2. solve the box QP exactly on ``C`` (:func:`ipao.optimize.solvers.box_qp` on the dense
+2. solve the box QP exactly on ``C`` (:func:`ipao.optimize.box_qp.box_qp` on the dense
    ``H_CC``, formed from the rows with curvature only), with ``Z`` at l;
 3. check the multipliers of ``Z`` with one matrix-free product ``H s``; release every spot
    whose multiplier is negative into ``C`` and repeat.
@@ -36,18 +36,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .solvers import (
-    SolveResult,
-    _chol_solve,
-    _primal_active_set,
-    box_qp,
-    dense_newton_point,
-    projected_newton,
-)
+from .box_qp import _chol_solve, _primal_active_set, box_qp
+from .solvers import SolveResult, dense_newton_point, projected_newton
 
 #: Candidate sets above this size are solved by :func:`_box_qp_large` (LAPACK Cholesky, and the
 #: primal active-set method started from where the primal-dual one stopped); below it by the
-#: compiled :func:`ipao.optimize.solvers.box_qp` of the one-layer solves.
+#: compiled :func:`ipao.optimize.box_qp.box_qp` of the one-layer solves.
 LARGE_QP = 200
 
 #: Release rounds per Newton point before it falls back to the dense QP on all spots (a
@@ -86,7 +80,7 @@ def _box_qp(H, c, lower, y0, active):
 
 def _box_qp_large(H: np.ndarray, c: np.ndarray, lower: np.ndarray, y0: np.ndarray,
                   active: np.ndarray, max_pdas: int = 8) -> np.ndarray:
-    """:func:`ipao.optimize.solvers.box_qp` for a few hundred variables or more.
+    """:func:`ipao.optimize.box_qp.box_qp` for a few hundred variables or more.
 
     The primal-dual active-set iteration, each free-block solve by LAPACK; when it has not
     settled after ``max_pdas`` iterations (it can cycle when H is not an M-matrix), the primal
