@@ -116,32 +116,53 @@ def _rows_gram_sub(indptr, indices, data, rows, h, colpos, U):
             U[b, a] = U[a, b]
 
 
+@numba.njit(cache=True, nogil=True)
+def _merge_csr(rows_a, ptr_a, idx_a, val_a, rows_b, ptr_b, idx_b, val_b, offset):
+    """Two CSR blocks on sorted row sets as one CSR on the union of their rows, the second
+    block's columns shifted by ``offset`` (so columns stay sorted within a row): one pass."""
+    na, nb = rows_a.size, rows_b.size
+    rows = np.empty(na + nb, dtype=np.int64)
+    ptr = np.empty(na + nb + 1, dtype=np.int64)
+    nnz = ptr_a[na] + ptr_b[nb]
+    idx = np.empty(nnz, dtype=np.int32)
+    val = np.empty(nnz, dtype=np.float32)
+    i = j = r = q = 0
+    ptr[0] = 0
+    while i < na or j < nb:
+        take_a = j >= nb or (i < na and rows_a[i] <= rows_b[j])
+        take_b = i >= na or (j < nb and rows_b[j] <= rows_a[i])
+        rows[r] = rows_a[i] if take_a else rows_b[j]
+        if take_a:
+            for p in range(ptr_a[i], ptr_a[i + 1]):
+                idx[q] = idx_a[p]
+                val[q] = val_a[p]
+                q += 1
+            i += 1
+        if take_b:
+            for p in range(ptr_b[j], ptr_b[j + 1]):
+                idx[q] = idx_b[p] + offset
+                val[q] = val_b[p]
+                q += 1
+            j += 1
+        r += 1
+        ptr[r] = q
+    return rows[:r].copy(), ptr[:r + 1].copy(), idx, val
+
+
 def merged_columns(parts: list) -> tuple:
-    """The columns of several stacks on the union of the rows they touch, as
+    """The columns of two stacks on the union of the rows they touch, as
     :func:`ipao.dose.products.layer_matrix` gives them for one: ``rows, rptr, ridx, rdata``.
 
-    ``parts`` is a list of ``(stack, spots, phases)``; the columns are numbered in that order.
-    Used by the in-horizon expectation: the next layer in its predicted phases from the phase
-    stack, the later layers of the horizon from the expected stack
+    ``parts`` is ``[(stack, spots, phases), (stack, spots, phases)]``; the columns are numbered
+    in that order. Used by the in-horizon expectation: the next layer in its predicted phases
+    from the phase stack, the later layers of the horizon from the expected stack
     (:func:`ipao.dose.products.expected_stack`)."""
     pieces = [(layer_matrix(st, np.asarray(s_, dtype=np.int64), ph), len(s_))
               for st, s_, ph in parts if len(s_)]
     if len(pieces) == 1:
         return pieces[0][0]
-    rows_all = np.unique(np.concatenate([p[0][0] for p in pieces]))
-    r_list, c_list, d_list = [], [], []
-    offset = 0
-    for (rows, ptr, idx, data), m in pieces:
-        local = np.searchsorted(rows_all, rows)
-        r_list.append(np.repeat(local, np.diff(ptr)))
-        c_list.append(idx.astype(np.int64) + offset)
-        d_list.append(data)
-        offset += m
-    M = sp.coo_array((np.concatenate(d_list), (np.concatenate(r_list), np.concatenate(c_list))),
-                     shape=(rows_all.size, offset)).tocsr()
-    M.sort_indices()
-    return (rows_all, M.indptr.astype(np.int64), M.indices.astype(np.int32),
-            M.data.astype(np.float32))
+    (a, m), (b, _) = pieces
+    return _merge_csr(*a, *b, m)
 
 
 class LayerProblem:
