@@ -26,6 +26,13 @@ LOWER = 0.02
 CFG = load_experiment_config()
 
 
+@pytest.fixture(autouse=True)
+def _reduced_path_on_small_horizons(monkeypatch):
+    """The test horizons (tens of spots) are below SMALL_HORIZON: take the reduced QP anyway,
+    which is what these tests are about."""
+    monkeypatch.setattr(an, "SMALL_HORIZON", 0)
+
+
 def _horizon(seed=0, scale=1.0):
     """A horizon problem over layers 1-3 of a 4-layer field (the rest of the dose constant)."""
     data = make_spot_data(n_spots_per_layer=24, n_layers=4, seed=seed)

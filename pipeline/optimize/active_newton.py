@@ -44,6 +44,11 @@ from .solvers import SolveResult, dense_newton_point, projected_newton
 #: compiled :func:`ipao.optimize.box_qp.box_qp` of the one-layer solves.
 LARGE_QP = 200
 
+#: Horizons of at most this many spots take the dense Newton point directly: there the dense QP
+#: is cheap and the candidate bookkeeping costs more than it saves (tiny phantom, 21-97 spots:
+#: 25-35 ms per solve against 20-30 ms dense, ipao bench).
+SMALL_HORIZON = 150
+
 #: Release rounds per Newton point before it falls back to the dense QP on all spots (a
 #: safeguard; each round releases every violated spot at once).
 MAX_ROUNDS = 8
@@ -125,6 +130,8 @@ def reduced_newton_point(problem, x: np.ndarray, d: np.ndarray, g: np.ndarray,
     lower : (m,) float64
         Bound l, MU.
     """
+    if x.size <= SMALL_HORIZON:
+        return dense_newton_point(problem, x, d, g, lower)
     rows, h_rows, _ = problem.curvature_rows(d)
     diag = problem.hess_diagonal(rows, h_rows)
     reg = 1e-9 * max(float(np.max(diag, initial=0.0)), 1e-300)
