@@ -249,3 +249,20 @@ def test_the_in_horizon_expectation_is_the_prediction_without_motion():
     np.testing.assert_allclose(still[1].dose, still[0].dose, rtol=1e-6, atol=1e-8)
     with pytest.raises(IpaoError):
         IpaoSettings(in_horizon="expected")  # needs the occupancy
+
+
+def test_presolve_starts_the_first_window_solve_warm():
+    """Planning the first field before beam on starts its first in-window solve near a solution:
+    fewer iterations there. It is a controller choice, not only a warm start: the spot times the
+    controller predicts come from the presolved weights, so the later problems change too."""
+    data, stack, objset, w, scen = _controller_setup(7)
+    base = dataclasses.replace(experiment_ipao_settings(CFG, Predictor("study", data.mean_period_s)),
+                               horizon="field", max_iter=None, rtol=1e-14)
+    cold = run_ipao(stack, data.spots, objset, w, scen, CFG.timing, base)
+    warm = run_ipao(stack, data.spots, objset, w, scen, CFG.timing,
+                    dataclasses.replace(base, presolve=True))
+    assert warm.layers["iterations"][0] < cold.layers["iterations"][0]
+    assert not np.allclose(warm.dose, cold.dose)
+    off = run_ipao(stack, data.spots, objset, w, scen, CFG.timing,
+                   dataclasses.replace(base, presolve=False))
+    np.testing.assert_array_equal(off.dose, cold.dose)  # off is the controller without it

@@ -37,7 +37,7 @@ from ..model.prediction import Predictor
 from .active_newton import SolveBudget
 from .layer import solve_layer
 from .layer_problem import merged_columns
-from .rest_dose import IncrementalPredictedRest, OccupancyRest, PredictedRest
+from .rest_dose import IncrementalPredictedRest, OccupancyRest, PredictedRest, occupancy_dose
 
 HORIZONS = ("layer", "two-layers", "field")
 #: How the controller times the spots it plans for under delivery-time uncertainty
@@ -110,6 +110,14 @@ class IpaoSettings:
         predicted phases (as the next layer), or on their expected dose over the phases,
         weighted by ``phase_occupancy`` (the next layer keeps its predicted phases), so that
         phase guesses many seconds ahead do not steer the layer about to be delivered.
+    presolve : bool
+        Multi-layer horizons: before beam on, plan the rest of the first field on the
+        prediction that its first layer is delivered as planned, so that the first solve inside
+        an energy switch starts from a near solution instead of 4DRO (the cold solve was the
+        slowest of a field-horizon replay on P101: 1.0 s of CPU against a p50 of 0.16 s). The
+        re-optimizations at the start of the later fields happen during the field change, not
+        an energy switch. A controller choice, not only a warm start: the spot times the
+        controller predicts come from the presolved weights. False: none (the runs so far).
     retime : int
         Re-timing rounds of the next layer (docs/method.md §7.5): after the solve, recompute the
         layer's spot times from the new weights, re-predict their phases and, if a phase
@@ -134,6 +142,7 @@ class IpaoSettings:
     deadline_ms: float | None = None
     retime: int = 0
     in_horizon: str = "predicted"
+    presolve: bool = False
     record_problems: bool = False
     problems: list = field(default_factory=list)
 
@@ -264,6 +273,28 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
         if li > 0 and spots.field[sl.start] != spots.field[sl.start - 1]:
             t_next = t_next_planned = 0.0  # a new field starts at a fresh cycle
         replan = li > 0 or settings.first_layer == "reoptimized"
+        if not replan and settings.presolve and settings.horizon != "layer" and len(slices) > 1 \
+                and spots.field[slices[1].start] == f:
+            # before beam on: plan the rest of the first field on the prediction that the first
+            # layer is delivered as planned, so that the first solve inside an energy switch
+            # starts warm (the solve itself is not timed against the window)
+            t_pred = _times_from(spots, x, np.arange(n), 0.0, timing)
+            observed = predictor.observe(scenario, f, 0.0, field_end)
+            s_all = predictor.predict(observed, spots.field, t_pred)
+            pre = np.arange(slices[1].start, _horizon_stop(slices, 1, spots.field, settings.horizon))
+            pre_constant = delivered.copy()
+            stack.dose(s_all[:sl.stop], x[:sl.stop], spots=g[:sl.stop], out=pre_constant)
+            beyond = np.arange(pre[-1] + 1, n)
+            if beyond.size and settings.rest_dose == "occupancy":
+                occupancy_dose(stack, x[beyond], g[beyond], settings.phase_occupancy, out=pre_constant)
+            elif beyond.size:
+                stack.dose(s_all[beyond], x[beyond], spots=g[beyond], out=pre_constant)
+            m1 = slices[1].stop - slices[1].start
+            cols = HorizonColumns(stack, expected, g[pre], m1)
+            res0 = solve_layer(objset, pre_constant, stack, g[pre], s_all[pre], x[pre],
+                               settings.lower, method=solver, max_iter=settings.max_iter,
+                               rtol=settings.rtol, columns=cols(s_all[pre][:m1]))
+            x[pre] = np.maximum(res0.x, settings.lower)
         if replan:
             budget = None if settings.deadline_ms is None else SolveBudget.after_ms(settings.deadline_ms)
             # the controller's view: now = end of the last delivered spot's irradiation
