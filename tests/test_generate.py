@@ -17,10 +17,9 @@ from ipao.model.phantom import build_phantom
 
 
 @pytest.fixture(scope="module")
-def tiny_file(tmp_path_factory):
-    out = tmp_path_factory.mktemp("gen")
-    path, report = generate_phantom("tiny", out, progress=False, figure_path=out / "phantom.png")
-    return path, report
+def tiny_file(tiny_generated):
+    """tiny generated with its picture (the session's one generate of tiny, conftest.py)."""
+    return tiny_generated
 
 
 def test_generate_tiny_roundtrip(tiny_file):

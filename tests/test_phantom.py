@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from builds import built
 
 from ipao.core.config import load_phantom_config
 from ipao.core.errors import ConfigError
@@ -83,7 +84,7 @@ def test_roi_relations(tiny):
 def test_deformation_invertible_and_static_outside_lung():
     # geometry changed intentionally (issue 14): the heart now moves by a fraction of the
     # diaphragm, so the old "heart static" assertion became "heart moves a little"
-    ph = build_phantom(load_phantom_config("P111"))   # the largest motion of the three patients
+    ph = built("P111")[1]   # the largest motion of the three patients (shared, builds.py)
     g = ph.grid
     x = g.centres()
     masks = ph.roi_masks(0)

@@ -6,23 +6,20 @@ import dataclasses
 
 import numpy as np
 import pytest
+from builds import built, forget
 
 from ipao.core.config import load_phantom_config
 from ipao.core.errors import ConfigError
 from ipao.dose import csda_range_cm, load_default_beam_model
 from ipao.dose.plan_geometry import PlanGeometry, build_plan_geometry, is_delivery_ordered
 from ipao.model.delivery import delivery_order
-from ipao.model.phantom import build_phantom
-
-_BUILT: dict[str, tuple] = {}
 
 
-def built(name):
-    if name not in _BUILT:
-        cfg = load_phantom_config(name)
-        ph = build_phantom(cfg)
-        _BUILT[name] = (cfg, ph, build_plan_geometry(ph, cfg))
-    return _BUILT[name]
+@pytest.fixture(scope="module", autouse=True)
+def _free_the_phantoms():
+    """The study phantoms are shared with test_phantom.py (builds.py); freed after this module."""
+    yield
+    forget()
 
 
 PATIENTS = ["P101", "P111", pytest.param("P114", marks=pytest.mark.slow)]
