@@ -379,6 +379,18 @@ def run_stage(cmd: list[str], label: str, stage_expected: float | None, rest_exp
     return rc
 
 
+def stamp_file(stamps: Path, st: Stage) -> Path:
+    """The file in ``stamps`` that records the fingerprint stage ``st`` last succeeded with."""
+    return stamps / (hashlib.sha1(st.name.encode()).hexdigest()[:12] + ".json")
+
+
+def write_stamp(stamps: Path, st: Stage, source: str) -> None:
+    """Record stage ``st`` as done with its inputs as they are now (a later run skips it while
+    they stay so and its outputs exist)."""
+    stamp_file(stamps, st).write_text(json.dumps({"stage": st.name,
+                                                  "fingerprint": fingerprint(st, source)}))
+
+
 def run_stages(stages: list[Stage], stamps: Path, source: str, force: bool = False,
                expected: dict[str, float] | None = None) -> tuple[int, list[tuple[str, str, float]]]:
     """Run ``stages`` in order, skipping each whose stamp in ``stamps`` records the same
@@ -396,7 +408,7 @@ def run_stages(stages: list[Stage], stamps: Path, source: str, force: bool = Fal
     for k, st in enumerate(stages, start=1):
         label = f"[stage {k}/{len(stages)}] {st.name}"
         rest = sum(expected.get(s2.name, 0.0) for s2 in stages[k:])
-        stamp = stamps / (hashlib.sha1(st.name.encode()).hexdigest()[:12] + ".json")
+        stamp = stamp_file(stamps, st)
         fp = fingerprint(st, source)
         if not force and not st.always and not (st.after_any and ran_any) and stamp.exists() \
                 and json.loads(stamp.read_text()).get("fingerprint") == fp \
@@ -423,7 +435,7 @@ def run_stages(stages: list[Stage], stamps: Path, source: str, force: bool = Fal
             print(f"== {st.name} failed (exit {rc}) after {dt:.1f} s", file=sys.stderr)
             return rc, timings
         # stamp after success only, with the inputs as they are now (outputs may be inputs later)
-        stamp.write_text(json.dumps({"stage": st.name, "fingerprint": fingerprint(st, source)}))
+        write_stamp(stamps, st, source)
         timings.append((st.name, "ran", dt))
         ran_any = True
     return 0, timings

@@ -67,10 +67,24 @@ def test_reproduce_killed_mid_stage_resumes_to_the_same_files(tmp_path, quick_ru
                 "--data", str(root / "data"), "--results", str(root / "results"),
                 "--predictor-ablations", ""]
 
+    import shutil
+
+    from ipao.core.provenance import source_fingerprint
+    from ipao.reproduce import plan_stages, write_stamp
+
     a_results, _, ra = quick_run
     assert ra.returncode == 0, ra.stderr[-2000:]
     b = tmp_path / "b"
     (b / "data").mkdir(parents=True)
+    # the spot file and plans of quick_run, recorded as done (what a first run of generate and
+    # optimize would leave): the run under test starts at the evaluate stage it is killed in
+    shutil.copyfile(a_results.parent / "data" / "tiny.h5", b / "data" / "tiny.h5")
+    shutil.copytree(a_results.parent / "data" / "tiny.plans", b / "data" / "tiny.plans")
+    stamps = b / "results" / ".stamps"
+    stamps.mkdir(parents=True)
+    for st in plan_stages(["tiny"], True, 1, (b / "data").resolve(), (b / "results").resolve()):
+        if st.name in ("generate tiny", "optimize tiny"):
+            write_stamp(stamps, st, source_fingerprint())
     proc = subprocess.Popen(cmd(b), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     parts = b / "results" / "tiny" / "parts-study"
@@ -83,6 +97,7 @@ def test_reproduce_killed_mid_stage_resumes_to_the_same_files(tmp_path, quick_ru
     r = subprocess.run(cmd(b), capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "generate tiny: up to date, skipped" in r.stdout
+    assert "optimize tiny: up to date, skipped" in r.stdout
     for f in ("metrics.csv", "summary.csv", "tiny/scenarios_study.csv", "tiny/layers_study.csv"):
         assert (a_results / f).read_bytes() == (b / "results" / f).read_bytes(), f
 
