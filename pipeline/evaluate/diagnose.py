@@ -292,52 +292,49 @@ def replay_probe(setup: Setup, probe: str, start: str = "4dro", order: list[int]
         lf = lay[lay["field"] == f]
         first.append(lf.iloc[: len(lf) // 2])
     fh = pd.concat(first)
-    row = {"phantom": data.name, "probe": probe, "start": start,
-           "fields": "+".join(str(f) for f in order) if plans is None
-           else "+".join(str(f) for f in sorted(set(data.spots.field[spot_sets["4dro"]]))),
-           "ipao_objective": ipao["objective"], "ipo_objective": ipo["objective"],
-           "objective_ratio": ipao["objective"] / ipo["objective"],
-           "start_objective": start_m["objective"],
-           # the share of the start's excess objective over IPO's that the controller removes
-           "gap_closed": ((start_m["objective"] - ipao["objective"])
-                          / (start_m["objective"] - ipo["objective"])
-                          if start_m["objective"] - ipo["objective"] > 1e-12 * ipo["objective"]
-                          else np.nan),
-           "ipao_d98": ipao["d98"], "ipo_d98": ipo["d98"], "d98_diff": ipao["d98"] - ipo["d98"],
-           "ipao_d2": ipao["d2"], "ipo_d2": ipo["d2"], "d2_diff": ipao["d2"] - ipo["d2"],
-           "layers": len(lay), "layer_share_median": float(lay["layer_share_mean"].median()),
-           "layer_share_p95": float(lay["layer_share_p95"].median()),
-           "field_rest_share_median": float(lay["field_rest_share_mean"].median()),
-           "plateau_share": float(lay["plateau_share"].median()),
-           "plateau_share_ctv": plan_p, "ipo_plateau_share_ctv": plan_q,
-           "at_bound": float(lay["at_bound"].mean()), "ipo_at_bound": float(lay["ipo_at_bound"].mean()),
-           "bound_gain": float(np.nanmedian(lay["bound_gain"])),
-           "first_half_mu_ratio": float(fh["ipao_mu"].sum() / fh["ipo_mu"].sum()),
-           "seconds": time.perf_counter() - t0}
+    fields = ("+".join(str(f) for f in order) if plans is None
+              else "+".join(str(f) for f in sorted(set(data.spots.field[spot_sets["4dro"]]))))
+    row = _comparison(data, probe, start, fields, ipao, ipo, start_m)
+    row.update({"layers": len(lay), "layer_share_median": float(lay["layer_share_mean"].median()),
+                "layer_share_p95": float(lay["layer_share_p95"].median()),
+                "field_rest_share_median": float(lay["field_rest_share_mean"].median()),
+                "plateau_share": float(lay["plateau_share"].median()),
+                "plateau_share_ctv": plan_p, "ipo_plateau_share_ctv": plan_q,
+                "at_bound": float(lay["at_bound"].mean()),
+                "ipo_at_bound": float(lay["ipo_at_bound"].mean()),
+                "bound_gain": float(np.nanmedian(lay["bound_gain"])),
+                "first_half_mu_ratio": float(fh["ipao_mu"].sum() / fh["ipo_mu"].sum()),
+                "seconds": time.perf_counter() - t0})
     return row, lay
 
 
-def _plan_row(data, probe, start, order, ipao, ipo, start_m, dl, seconds) -> dict:
-    """The plan-level row of a controller probe (the per-layer measures left empty)."""
-    lay = dl.layers
-    return {"phantom": data.name, "probe": probe, "start": start,
-            "fields": "+".join(str(f) for f in order),
+def _comparison(data, probe, start, fields, ipao, ipo, start_m) -> dict:
+    """The columns every probe has: IPAO against IPO and the start in the nominal scenario."""
+    return {"phantom": data.name, "probe": probe, "start": start, "fields": fields,
             "ipao_objective": ipao["objective"], "ipo_objective": ipo["objective"],
             "objective_ratio": ipao["objective"] / ipo["objective"],
             "start_objective": start_m["objective"],
+            # the share of the start's excess objective over IPO's that the controller removes
             "gap_closed": ((start_m["objective"] - ipao["objective"])
                            / (start_m["objective"] - ipo["objective"])
                            if start_m["objective"] - ipo["objective"] > 1e-12 * ipo["objective"]
                            else np.nan),
             "ipao_d98": ipao["d98"], "ipo_d98": ipo["d98"], "d98_diff": ipao["d98"] - ipo["d98"],
-            "ipao_d2": ipao["d2"], "ipo_d2": ipo["d2"], "d2_diff": ipao["d2"] - ipo["d2"],
-            "layers": int(lay["layer"].size),
-            "predicted_correct": float(np.mean(lay["predicted_correct"])),
-            "predicted_correct_min": float(np.min(lay["predicted_correct"])),
-            "retime_rounds": float(np.mean(lay["retime_rounds"])),
-            "solve_ms_p50": float(np.percentile(lay["solve_ms"], 50)),
-            "solve_ms_max": float(np.max(lay["solve_ms"])),
-            "seconds": seconds}
+            "ipao_d2": ipao["d2"], "ipo_d2": ipo["d2"], "d2_diff": ipao["d2"] - ipo["d2"]}
+
+
+def _plan_row(data, probe, start, order, ipao, ipo, start_m, dl, seconds) -> dict:
+    """The plan-level row of a controller probe (the per-layer measures left empty)."""
+    lay = dl.layers
+    row = _comparison(data, probe, start, "+".join(str(f) for f in order), ipao, ipo, start_m)
+    row.update({"layers": int(lay["layer"].size),
+                "predicted_correct": float(np.mean(lay["predicted_correct"])),
+                "predicted_correct_min": float(np.min(lay["predicted_correct"])),
+                "retime_rounds": float(np.mean(lay["retime_rounds"])),
+                "solve_ms_p50": float(np.percentile(lay["solve_ms"], 50)),
+                "solve_ms_max": float(np.max(lay["solve_ms"])),
+                "seconds": seconds})
+    return row
 
 
 def terms_table(setup: Setup) -> pd.DataFrame:

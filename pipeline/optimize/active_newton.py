@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .box_qp import _chol_solve, _primal_active_set, box_qp
+from .box_qp import _primal_active_set, box_qp, pdas_last
 from .solvers import SolveResult, dense_newton_point, projected_newton
 
 #: Candidate sets above this size are solved by :func:`_box_qp_large` (LAPACK Cholesky, and the
@@ -93,21 +93,9 @@ def _box_qp_large(H: np.ndarray, c: np.ndarray, lower: np.ndarray, y0: np.ndarra
     instead of from ``y0``: on cold starts, where several hundred spots must reach the bound,
     the primal method from ``y0`` fixed them one blocked step at a time (0.9 s of a 1.5 s P101
     solve)."""
-    scale = max(float(np.max(np.abs(c), initial=0.0)), 1e-300)
-    tol = 1e-14 * scale
-    A = np.asarray(active, dtype=bool).copy()
-    y = lower.copy()
-    for _ in range(max_pdas):
-        free = ~A
-        y = lower.copy()
-        if free.any():
-            rhs = -c[free] - H[np.ix_(free, A)] @ lower[A]
-            y[free] = _chol_solve(H[np.ix_(free, free)], rhs)
-        lam = H @ y + c
-        new = np.where(A, lam > -tol, y < lower)
-        if np.array_equal(new, A):
-            return np.maximum(y, lower)
-        A = new
+    settled, y, A = pdas_last(H, c, lower, active, max_pdas)
+    if settled:
+        return y
     start = np.where(A, lower, np.maximum(y, lower))
     return _primal_active_set(H, c, lower, start, A)
 

@@ -39,9 +39,18 @@ def _pdas(H: np.ndarray, c: np.ndarray, lower: np.ndarray, active: np.ndarray,
     Usually 2-4 iterations from a warm start, but it can cycle when H is not an M-matrix:
     returns None if it has not settled in ``max_iter`` iterations.
     """
+    settled, y, _ = pdas_last(H, c, lower, active, max_iter)
+    return y if settled else None
+
+
+def pdas_last(H: np.ndarray, c: np.ndarray, lower: np.ndarray, active: np.ndarray,
+              max_iter: int = 8) -> tuple[bool, np.ndarray, np.ndarray]:
+    """:func:`_pdas`, also returning where it stopped: ``(settled, y, active)``; ``y`` is the
+    solution when settled, else the last iterate (not projected) with its active set."""
     scale = max(float(np.max(np.abs(c), initial=0.0)), 1e-300)
     tol = 1e-14 * scale
-    A = active.copy()
+    A = np.asarray(active, dtype=bool).copy()
+    y = lower.copy()
     for _ in range(max_iter):
         free = ~A
         y = lower.copy()
@@ -51,9 +60,9 @@ def _pdas(H: np.ndarray, c: np.ndarray, lower: np.ndarray, active: np.ndarray,
         lam = H @ y + c
         new = np.where(A, lam > -tol, y < lower)
         if np.array_equal(new, A):
-            return np.maximum(y, lower)
+            return True, np.maximum(y, lower), A
         A = new
-    return None
+    return False, y, A
 
 
 @numba.njit(cache=True, nogil=True)
