@@ -287,18 +287,8 @@ def run_bench(spot_file: str | Path, n_scenarios: int = 2, max_clarabel: int = 4
         if method == "newton":
             newton_times = np.array(times)
     # Clarabel and OSQP on the bounded problems of the subset, in a separate process
-    bounded = [bounded_problem(objset, problems[i][0], stack, *problems[i][1:], lower)
-               for i in sub]
-    try:
-        import osqp  # noqa: F401
-        with_osqp = True
-    except ImportError:
-        with_osqp = False
-    if progress:
-        print(f"Clarabel{' and OSQP' if with_osqp else ''} on {len(sub)} bounded layer "
-              "problems in a subprocess ...", flush=True)
-    child = _in_subprocess(solve_bounded, bounded, with_osqp)
-    del bounded
+    child, with_osqp = _reference_solves(objset, stack, problems, sub, lower,
+                                         "bounded layer", progress)
     out["solver_subprocess_peak_memory_mb"] = child["peak_memory_mb"]
     ref = np.asarray(child["clarabel_f"])
     results["clarabel"] = {**_stats_ms(np.array(child["clarabel_s"])), "problems": "subset"}
@@ -368,6 +358,23 @@ def run_bench(spot_file: str | Path, n_scenarios: int = 2, max_clarabel: int = 4
     return out
 
 
+def _reference_solves(objset, stack, problems, sub, lower: float, what: str,
+                      progress: bool) -> tuple[dict, bool]:
+    """Clarabel (and OSQP when installed) on the recorded problems ``sub``, as bounded problems
+    in a separate process (:func:`solve_bounded`); returns its report and whether OSQP ran."""
+    bounded = [bounded_problem(objset, problems[i][0], stack, *problems[i][1:], lower)
+               for i in sub]
+    try:
+        import osqp  # noqa: F401
+        with_osqp = True
+    except ImportError:
+        with_osqp = False
+    if progress:
+        print(f"Clarabel{' and OSQP' if with_osqp else ''} on {len(sub)} {what} "
+              "problems in a subprocess ...", flush=True)
+    return _in_subprocess(solve_bounded, bounded, with_osqp), with_osqp
+
+
 def _field_horizon_bench(ctx, scenarios, predictor, w, max_clarabel: int, progress: bool) -> dict:
     """Section 1b: the field horizon (every remaining layer of the field re-optimized at each
     point, issue 23). Its problems are recorded from IPAO replays with that horizon, then solved
@@ -427,17 +434,8 @@ def _field_horizon_bench(ctx, scenarios, predictor, w, max_clarabel: int, progre
     rng = np.random.default_rng(1)
     sub = np.sort(rng.choice(len(problems), min(max_clarabel, len(problems)), replace=False))
     if sub.size:
-        bounded = [bounded_problem(objset, problems[i][0], stack, *problems[i][1:], lower) for i in sub]
-        try:
-            import osqp  # noqa: F401
-            with_osqp = True
-        except ImportError:
-            with_osqp = False
-        if progress:
-            print(f"Clarabel{' and OSQP' if with_osqp else ''} on {sub.size} field-horizon "
-                  "problems in a subprocess ...", flush=True)
-        child = _in_subprocess(solve_bounded, bounded, with_osqp)
-        del bounded
+        child, with_osqp = _reference_solves(objset, stack, problems, sub, lower,
+                                             "field-horizon", progress)
         ref = np.asarray(child["clarabel_f"])
         solvers["clarabel"] = {**_stats_ms(np.array(child["clarabel_s"])), "problems": "subset"}
         gap = (objectives["active-newton"][sub] - ref) / np.abs(ref)

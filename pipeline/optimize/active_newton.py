@@ -110,7 +110,7 @@ def reduced_newton_point(problem, x: np.ndarray, d: np.ndarray, g: np.ndarray,
     Parameters
     ----------
     problem : LayerProblem
-        Needs ``curvature_rows``, ``hess_diagonal``, ``hessian_sub`` and ``hessp_rows``.
+        Needs ``curvature_rows``, ``hess_diagonal``, ``hessian_block`` and ``hessp_rows``.
     x, g : (m,) float64
         Current weights (MU, >= lower) and the objective's gradient there.
     d : (n_rows,) float64

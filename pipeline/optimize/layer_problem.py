@@ -88,35 +88,6 @@ def _rows_hess_diag(indptr, indices, data, rows, h, out):
 
 
 @numba.njit(cache=True, nogil=True)
-def _rows_gram_sub(indptr, indices, data, rows, h, colpos, U):
-    """``U += sum_{r in rows} h_r b_r b_r^T`` with ``b_r`` row r's entries in the columns of a
-    subset (``colpos[j]`` = position of column j in the subset, -1 outside it); U is the
-    subset's (k, k) Gram matrix. Columns are ascending within a row, so ``pos`` is too: only
-    the upper triangle is accumulated, then mirrored."""
-    k = U.shape[0]
-    pos = np.empty(k, dtype=np.int64)
-    val = np.empty(k)
-    for t in range(rows.size):
-        r = rows[t]
-        n = 0
-        for p in range(indptr[r], indptr[r + 1]):
-            q = colpos[indices[p]]
-            if q >= 0:
-                pos[n] = q
-                val[n] = np.float64(data[p])
-                n += 1
-        w = h[t]
-        for a in range(n):
-            wa = w * val[a]
-            pa = pos[a]
-            for b in range(a, n):
-                U[pa, pos[b]] += wa * val[b]
-    for a in range(k):
-        for b in range(a + 1, k):
-            U[b, a] = U[a, b]
-
-
-@numba.njit(cache=True, nogil=True)
 def _merge_csr(rows_a, ptr_a, idx_a, val_a, rows_b, ptr_b, idx_b, val_b, offset):
     """Two CSR blocks on sorted row sets as one CSR on the union of their rows, the second
     block's columns shifted by ``offset`` (so columns stay sorted within a row): one pass."""
@@ -310,16 +281,6 @@ class LayerProblem:
         ptr, idx, data = self._csr
         _rows_hess_diag(ptr, idx, data, rows, h_rows, out)
         return out
-
-    def hessian_sub(self, rows: np.ndarray, h_rows: np.ndarray, subset: np.ndarray) -> np.ndarray:
-        """Dense ``(A^T diag(h) A)[subset, subset]`` (k, k) from the rows with curvature: the
-        Hessian of the spots that can still move, O(sum over rows of their subset entries^2)."""
-        colpos = np.full(self.n, -1, dtype=np.int64)
-        colpos[subset] = np.arange(subset.size)
-        U = np.zeros((subset.size, subset.size))
-        ptr, idx, data = self._csr
-        _rows_gram_sub(ptr, idx, data, rows, h_rows, colpos, U)
-        return U
 
     def _update_gram(self, d: np.ndarray) -> None:
         """Bring the kept upper triangle of ``A^T diag(h) A`` to the ``h`` of dose ``d``: the
