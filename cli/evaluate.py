@@ -71,8 +71,12 @@ def evaluate(
     from ipao.core.atomic import check_output_path
     from ipao.core.store import read_spot_data
     from ipao.evaluate.executors import make_executor
-    from ipao.evaluate.runner import (evaluate_file, model_suffix, named_ipao_method,
-                                      scenarios_per_second)
+    from ipao.evaluate.runner import (
+        evaluate_file,
+        model_suffix,
+        named_ipao_method,
+        scenarios_per_second,
+    )
 
     # a method named twice is evaluated once (its rows would otherwise count twice in report)
     names = tuple(dict.fromkeys(m.strip().lower() for m in methods.split(",") if m.strip()))

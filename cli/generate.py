@@ -29,6 +29,11 @@ def generate(
         "", "--extra-amplitudes",
         help="Comma-separated amplitudes beyond end-inhale (> 0.9, e.g. 1.15,1.3): extra phases "
              "deformed to them, stored as extra dose matrices for --motion irregular/recorded."),
+    lung_texture: float = typer.Option(
+        None, "--lung-texture", metavar="SD",
+        help="Give the lung parenchyma a random density texture of relative standard deviation "
+             "SD (0-1; integral scale anatomy.lung_texture_length_cm, default 0.6 cm), a data "
+             "ablation on Bragg-peak spread in lung; writes <phantom>-t<SD>.h5."),
     extend: Path = typer.Option(
         None, "--extend",
         help="Add the --extra-amplitudes phases to this existing spot-data file of the phantom "
@@ -47,6 +52,8 @@ def generate(
 
     if not (math.isfinite(motion_scale) and 0.0 <= motion_scale <= 3.0):
         raise IpaoError(f"--motion-scale must be a number in [0, 3], got {motion_scale}")
+    if lung_texture is not None and not (math.isfinite(lung_texture) and 0.0 <= lung_texture <= 1.0):
+        raise IpaoError(f"--lung-texture must be a number in [0, 1], got {lung_texture}")
     from ipao.dose.generate import check_extra_amplitudes
     try:
         extras = [float(v) for v in extra_amplitudes.split(",") if v.strip()]
@@ -58,6 +65,8 @@ def generate(
         from ipao.dose.generate import extend_spot_file
         if not extras:
             raise IpaoError("--extend needs --extra-amplitudes")
+        if lung_texture is not None:
+            raise IpaoError("--extend adds phases to an existing file; --lung-texture cannot change it")
         bm = None
         if beam_model is not None:
             from ipao.dose import BeamModel
@@ -66,7 +75,8 @@ def generate(
         typer.echo(f"  added extra phases at amplitudes {', '.join(f'{a:g}' for a in extras)} to {path}")
         return
     out = out if out is not None else output_data_dir()
-    suffix = "" if motion_scale == 1.0 else f"-m{motion_scale:g}"
+    from ipao.dose.generate import stem_suffix
+    suffix = stem_suffix(motion_scale, lung_texture)
     names = ["P101", "P111", "P114"] if phantom == "all" else [phantom]
     configs = [load_phantom_config(name) for name in names]  # one-line errors for bad names
     if out.exists() and not out.is_dir():
@@ -95,7 +105,8 @@ def generate(
     for cfg in configs:
         fig = figures / cfg.name / f"phantom{suffix}.png"
         path, report = generate_phantom(cfg, out, progress=not quiet, figure_path=fig, beam_model=bm,
-                                        motion_factor=motion_scale, extra_amplitudes=extras)
+                                        motion_factor=motion_scale, extra_amplitudes=extras,
+                                        lung_texture_sd=lung_texture)
         typer.echo(report.format_report())
         typer.echo(f"  picture {fig}")
         if not all(m.ok for m in report.matches):

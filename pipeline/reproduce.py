@@ -46,10 +46,13 @@ class Stage:
 #: ``<results>/ablations/<phantom>-<suffix>/``. ``motion``: the phantom regenerated with its
 #: breathing motion scaled (interplay strength); ``config``: one setting of the experiment
 #: configuration changed (written to ``<results>/ablations/configs/<name>.toml``), the spot
-#: file shared through a hard link so that its plans are its own.
+#: file shared through a hard link so that its plans are its own; ``texture``: the phantom
+#: regenerated with a random lung density texture of that relative sd (Bragg-peak spread in
+#: lung, docs/method.md §2.3).
 DATA_ABLATIONS: dict[str, dict] = {
     "motion-0.5": {"motion": 0.5},
     "motion-1.5": {"motion": 1.5},
+    "lung-texture-0.3": {"texture": 0.3},
     "filtering-off": {"config": ("filtering", "enabled", "false")},
     "objective-sum": {"config": (None, "objective_normalization", '"sum"')},
 }
@@ -187,12 +190,15 @@ def _data_ablation_stages(ph: str, h5: Path, exp: Path, workers: int, data: Path
     for name in names:
         spec = DATA_ABLATIONS[name]
         cfg_in = exp
-        if "motion" in spec:
-            f = spec["motion"]
-            folder = f"{ph}-m{f:g}"
+        if "motion" in spec or "texture" in spec:
+            from .dose.generate import stem_suffix
+            f, sd = spec.get("motion", 1.0), spec.get("texture")
+            folder = f"{ph}{stem_suffix(f, sd)}"
             target = data / f"{folder}.h5"
+            option = (["--motion-scale", f"{f:g}"] if "motion" in spec
+                      else ["--lung-texture", f"{sd:g}"])
             stages.append(Stage(f"generate {folder}", "generate",
-                                ["generate", "--phantom", ph, "--motion-scale", f"{f:g}", "--out",
+                                ["generate", "--phantom", ph, *option, "--out",
                                  str(data), "--figures", str(results / "ablations"), "--quiet"],
                                 [phantom_config_path(ph), data_file("beam_model.toml")], [target]))
         else:

@@ -249,3 +249,63 @@ def test_motion_factor_scales_the_motion():
     assert abs(half.deformation.scale_cm / base.deformation.scale_cm - 0.5) < 1e-12
     assert half.tumour.radius_cm == base.tumour.radius_cm
     assert abs(half.motion_measure_cm() / base.motion_measure_cm() - 0.5) < 0.05
+
+
+def test_lung_texture_moments_and_integral_scale():
+    """The texture has mean 1 and the configured sd at arbitrary points (not only on its
+    lattice), and the variance of its line integral over L >> ell is sd^2 L ell, the formula
+    the docstring gives for the spread of the water-equivalent depth through textured lung."""
+    from ipao.model.anatomy import LungTexture
+
+    sd, ell, pitch = 0.1, 0.6, 0.15
+    lo, hi = np.zeros(3), np.array([32.0, 24.0, 24.0])
+    tex = LungTexture(sd, ell, 7, lo, hi, pitch)
+    rng = np.random.default_rng(0)
+    tau = tex(rng.uniform(lo + 1, hi - 1, size=(200_000, 3)))
+    assert tau.min() > 0.0
+    assert abs(tau.mean() - 1.0) < 0.01
+    assert abs(tau.std() / sd - 1.0) < 0.08, tau.std()
+    # line integrals along x, 6 cm (10 ell) long, on lines 2 cm apart (> 3 ell: independent)
+    L, step = 6.0, pitch / 2
+    xs = np.arange(1.0, 31.0, step)
+    ints = []
+    for y in np.arange(1.0, 23.5, 2.0):
+        for z in np.arange(1.0, 23.5, 2.0):
+            v = tex(np.column_stack([xs, np.full_like(xs, y), np.full_like(xs, z)]))
+            n = int(round(L / step))
+            for k in range(len(xs) // n):
+                ints.append(v[k * n:(k + 1) * n].sum() * step)
+    # 720 independent integrals: a 5 % standard error; interpolation between the lattice nodes
+    # lengthens the scale by a few per cent (measured 0.99-1.17 on three seeds at 320 lines)
+    ratio = np.var(ints) / (sd**2 * L * ell)
+    assert 0.8 < ratio < 1.25, (ratio, len(ints))
+
+
+def test_lung_texture_moves_with_the_lung_and_keeps_its_mass():
+    """With texture, the density of a phase is rho_lung tau(X) / det grad phi at each lung
+    voxel's material point, the lung's mass is conserved on every phase, and the undeformed
+    lung voxels vary by about the configured sd; sd = 0 leaves the smooth lung."""
+    assert build_phantom(load_phantom_config("tiny")).lung_texture is None
+    sd = 0.3
+    ph = build_phantom(_cfg(lung_texture_sd=sd, lung_texture_length_cm=0.8))
+    assert ph.lung_texture is not None
+    g, vv = ph.grid, ph.grid.voxel_volume_cm3
+    rest = ph.regions(g.centres())
+    lung0 = (rest["right lung"] | rest["left lung"]) & ~rest["CTV"]
+    d0 = ph.density_at(g.centres(), rest)
+    rel = d0[lung0] / ph.anatomy.density_lung
+    assert abs(rel.std() / sd - 1.0) < 0.15 and abs(rel.mean() - 1.0) < 0.03
+    mass0 = float(d0[lung0].sum()) * vv
+    for s in (0, 4, 7):
+        m = ph.roi_masks(s, include_itv=False)
+        lung = (m["right lung"] | m["left lung"]) & ~m["CTV"]
+        mass = float(ph.density(s)[lung].astype(float).sum()) * vv
+        assert abs(mass / mass0 - 1.0) < 0.015, (s, mass, mass0)
+    a, rising = phase_amplitude(0)
+    idx = np.flatnonzero((ph.roi_masks(0)["healthy lung"]).ravel())[::37]
+    X = ph.from_phase(g.centres(idx), 0)
+    J = ph.deformation.jacobian(X, a, rising)
+    np.testing.assert_allclose(ph.density(0).ravel()[idx], 0.26 * ph.lung_texture(X) / J,
+                               rtol=1e-5)
+    with pytest.raises(ConfigError, match="lung_texture_length_cm"):
+        build_phantom(_cfg(lung_texture_sd=0.3, lung_texture_length_cm=0.2))

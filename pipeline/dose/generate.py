@@ -10,6 +10,7 @@ float32 matrix (rows x spots, Gy/MU) per phase goes to :func:`ipao.store.write_s
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -217,12 +218,20 @@ def phase_matrix(phantom: Phantom, plan: PlanGeometry, s: int, voxel_index: np.n
     return mat
 
 
+def stem_suffix(motion_factor: float = 1.0, lung_texture_sd: float | None = None) -> str:
+    """File-name suffix of a data-ablation phantom: ``-m<factor>`` for scaled motion,
+    ``-t<sd>`` for an overridden lung texture, empty for the study phantom."""
+    out = "" if float(motion_factor) == 1.0 else f"-m{float(motion_factor):g}"
+    return out if lung_texture_sd is None else f"{out}-t{float(lung_texture_sd):g}"
+
+
 def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Path,
                      progress: bool = True, figure_path: str | Path | None = None,
                      reference_phase: int | None = None, beam_model=None,
                      rel_cutoff: float | None = None, motion_factor: float = 1.0,
                      oar_check: bool = True,
-                     extra_amplitudes: tuple[float, ...] = ()) -> tuple[Path, GenerateReport]:
+                     extra_amplitudes: tuple[float, ...] = (),
+                     lung_texture_sd: float | None = None) -> tuple[Path, GenerateReport]:
     """Build a phantom and its plan, compute the 10 per-phase dose-influence matrices and write
     ``<out_dir>/<name>.h5``.
 
@@ -243,6 +252,8 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
     extra_amplitudes : amplitudes beyond phase 0 (> 0.9, increasing) of extra phases: the
         phantom deformed to each (falling half), its dose matrix stored in ``/dose_extra``
         (docs/method.md §3.7); the 10 phases are computed exactly as without them
+    lung_texture_sd : overrides ``anatomy.lung_texture_sd`` (relative sd of the lung density,
+        a data ablation, docs/method.md §2.3); the output is ``<name>-t<sd>.h5`` when given
 
     Returns
     -------
@@ -257,6 +268,10 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
     extra_amplitudes = check_extra_amplitudes(extra_amplitudes)
     rel_cutoff = DEFAULT_REL_CUTOFF if rel_cutoff is None else float(rel_cutoff)
     cfg = name_or_cfg if isinstance(name_or_cfg, PhantomConfig) else load_phantom_config(name_or_cfg)
+    if lung_texture_sd is not None:
+        # the phantom keeps its name (so its scenarios and seeds are the smooth phantom's)
+        cfg = dataclasses.replace(cfg, anatomy={**cfg.anatomy,
+                                                "lung_texture_sd": float(lung_texture_sd)})
     bm = beam_model if beam_model is not None else load_default_beam_model()
     factor = float(motion_factor)
     phantom = build_phantom(cfg, reference_phase=reference_phase, motion_factor=factor)
@@ -277,7 +292,11 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
             "phantom_config_hash": config_hash(cfg), "beam_model": str(bm.name),
             "beam_model_source": str(bm.source), "rel_cutoff": float(rel_cutoff),
             "isocentre_cm": ",".join(f"{v:.6f}" for v in plan.isocentre_cm),
-            "motion_scale_factor": factor}
+            "motion_scale_factor": factor,
+            "lung_texture_sd": float(phantom.anatomy.lung_texture_sd)}
+    if phantom.lung_texture is not None:
+        prov["lung_texture_length_cm"] = float(phantom.anatomy.lung_texture_length_cm)
+        prov["lung_texture_seed"] = int(phantom.anatomy.lung_texture_seed)
     for k, v in phantom.calibration.items():
         prov[f"calibration_{k}"] = v if isinstance(v, str | int) else float(v)
     for m in report.matches:
@@ -332,8 +351,7 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
             for k, v in report.oar_d2_percent.items():
                 data.provenance[f"uniform_start_nominal_d2_percent_{k.lower()}"] = float(v)
 
-    stem = cfg.name if factor == 1.0 else f"{cfg.name}-m{factor:g}"
-    out = Path(out_dir) / f"{stem}.h5"
+    out = Path(out_dir) / f"{cfg.name}{stem_suffix(factor, lung_texture_sd)}.h5"
     path = write_spot_data(out, data, extra_dose=(extra_amplitudes, extra) if extra_amplitudes else None,
                            phases=phases())
     report.path = Path(path)
@@ -369,8 +387,6 @@ def _extra_phase_matrices(phantom: Phantom, plan: PlanGeometry, voxel_index: np.
     """Dose matrices (mapped to the reference phase) of the phantom deformed to each extra
     amplitude (docs/method.md §3.7). A copy of the phantom holds the amplitudes, so the 10
     phases of ``phantom`` stay exactly as they are; the deformation must stay invertible."""
-    import dataclasses
-
     from ..core.errors import IpaoError
     from ..dose import rsp_from_density
 

@@ -83,6 +83,12 @@ class AnatomyConfig:
     rigid_shift_cm: tuple[float, ...] = field(default=(0.0, 0.0, 1.0), metadata=_vec(3, -10.0, 10.0))
     calibrate: bool = True
     reference_phase: int = field(default=0, metadata=check(0, N_PHASES - 1))
+    # lung texture (a data ablation; docs/method.md §2.3): the parenchyma's density times a
+    # log-normal random field of mean 1 and relative standard deviation lung_texture_sd, whose
+    # integral scale along a line is lung_texture_length_cm; 0 = the smooth lung (default)
+    lung_texture_sd: float = field(default=0.0, metadata=check(0.0, 1.0))
+    lung_texture_length_cm: float = field(default=0.6, metadata=check(0.1, 10.0))
+    lung_texture_seed: int = field(default=1, metadata=check(0, 2**31 - 1))
 
     def validate(self) -> str | None:
         lengths = {"grid_size_cm": 3, "body_semi_axes_cm": 2, "lung_centre_cm": 3,
@@ -94,6 +100,11 @@ class AnatomyConfig:
                 return f"{name}: expected {n} numbers, got {len(getattr(self, name))}"
         if self.calibrate and self.deformation == "rigid":
             return "calibrate: must be false with deformation = 'rigid'"
+        if self.lung_texture_sd > 0.0 and self.lung_texture_length_cm < texture_min_length_cm(
+                self.voxel_size_cm):
+            return (f"lung_texture_length_cm: {self.lung_texture_length_cm} cm is finer than the "
+                    f"texture lattice resolves at voxel_size_cm = {self.voxel_size_cm}; use at "
+                    f"least {texture_min_length_cm(self.voxel_size_cm):.3f} cm")
         return None
 
 
@@ -150,3 +161,94 @@ class Tumour:
         n = v / np.maximum(r, 1e-12)[:, None]
         h = np.cos(self._freq[None, :] * (n @ self._dirs.T) * np.pi + self._phase) @ self._amp
         return r <= 1.0 + self.irregularity * h
+
+
+# --------------------------------------------------------------------------------------------
+# Lung texture
+# --------------------------------------------------------------------------------------------
+
+#: Integral scale of a Gaussian-smoothed white noise over the smoothing kernel's sigma: its
+#: autocorrelation is a Gaussian of sigma sqrt(2) sigma_k, whose integral along a line is
+#: sqrt(2 pi) sqrt(2) sigma_k = 2 sqrt(pi) sigma_k.
+_INTEGRAL_SCALE_PER_SIGMA = 2.0 * np.sqrt(np.pi)
+
+
+def texture_min_length_cm(voxel_size_cm: float) -> float:
+    """Shortest integral scale the texture lattice (pitch half a voxel) resolves: the
+    smoothing kernel's sigma must be at least one lattice pitch, cm."""
+    return _INTEGRAL_SCALE_PER_SIGMA * 0.5 * float(voxel_size_cm)
+
+
+class LungTexture:
+    """Relative density of the lung parenchyma, a function of the material point.
+
+    A smooth lung (the default) has one density. Real lung on a CT is heterogeneous from voxel
+    to voxel (vessels, bronchi, septa), and a proton ray through it collects a water-equivalent
+    depth that varies from ray to ray: neighbouring rays of one pencil beam stop at different
+    depths, which spreads the beam's Bragg peak. The source's Monte Carlo dose on patient CTs
+    has that spread; the analytical engine has it too once the density varies across the
+    beam, because every point takes the depth of its own ray (:mod:`ipao.dose.influence`).
+
+    Model: ``tau(X) = exp(s g(X) - s^2 / 2)``, ``s^2 = ln(1 + sd^2)``, with ``g`` a Gaussian
+    random field of mean 0 and variance 1 (white noise on a lattice of half-voxel pitch,
+    smoothed by a Gaussian kernel), so ``tau`` has mean 1, standard deviation ``sd`` and is
+    positive. Its integral scale along a line, ``ell = integral of corr(r) dr``, sets the
+    spread of the depth collected over a lung path of length ``L >> ell``:
+    ``sd_WEPL ~ rho_lung RSP sd sqrt(L ell)`` (for ``sd`` small; test_phantom checks it on
+    the lattice). The texture is defined in the undeformed configuration and moves with the
+    tissue; the density of a phase is ``density_lung tau(X) / det grad phi``, so the lung's
+    mass stays conserved.
+
+    Parameters
+    ----------
+    sd : float
+        Relative standard deviation of the density, unitless, > 0.
+    length_cm : float
+        Integral scale ``ell``, cm.
+    seed : int
+        Seed of the white noise (recorded in the phantom's ``[anatomy]`` table).
+    lo_cm, hi_cm : array_like, shape (3,)
+        Corners of the box the lattice covers, cm; points outside take the nearest value.
+    pitch_cm : float
+        Lattice pitch, cm (half the phantom voxel).
+    """
+
+    def __init__(self, sd: float, length_cm: float, seed: int, lo_cm, hi_cm,
+                 pitch_cm: float):
+        from scipy.ndimage import gaussian_filter
+
+        self.sd = float(sd)
+        self.length_cm = float(length_cm)
+        self.pitch_cm = float(pitch_cm)
+        sigma_k = self.length_cm / _INTEGRAL_SCALE_PER_SIGMA
+        if sigma_k < self.pitch_cm * (1 - 1e-9):
+            raise ValueError(f"lung texture: integral scale {length_cm} cm below the lattice's "
+                             f"{_INTEGRAL_SCALE_PER_SIGMA * pitch_cm:.3f} cm")
+        self.lo_cm = np.asarray(lo_cm, float)
+        shape = np.ceil((np.asarray(hi_cm, float) - self.lo_cm) / self.pitch_cm).astype(int) + 1
+        rng = np.random.default_rng(int(seed))
+        g = gaussian_filter(rng.standard_normal(tuple(shape)).astype(np.float32),
+                            sigma_k / self.pitch_cm, mode="wrap")
+        g -= g.mean()
+        g /= g.std()            # unit variance on the lattice nodes
+        # Between the nodes trilinear interpolation averages correlated neighbours and lowers
+        # the variance: at a uniformly random offset by prod over the axes of
+        # (2 + rho_1) / 3, rho_1 the lattice's correlation at one pitch along that axis
+        # (measured 0.83 at the shortest allowed scale, a 9 % lower sd before this factor).
+        # The phases sample the texture at the material points of moved voxels, at arbitrary
+        # offsets, so the field is scaled for those.
+        rho1 = [float(np.mean(g * np.roll(g, 1, axis=k))) for k in range(3)]
+        g /= np.sqrt(np.prod([(2.0 + r) / 3.0 for r in rho1]))
+        self._g = g
+        self._s = float(np.sqrt(np.log1p(self.sd**2)))
+
+    def __call__(self, X: np.ndarray) -> np.ndarray:
+        """Relative density ``tau`` at material points ``X`` (n, 3) cm, trilinear on the lattice."""
+        from scipy.ndimage import map_coordinates
+
+        X = np.asarray(X, float).reshape(-1, 3)
+        if len(X) == 0:
+            return np.empty(0)
+        coords = ((X - self.lo_cm) / self.pitch_cm).T
+        g = map_coordinates(self._g, coords, order=1, mode="nearest").astype(float)
+        return np.exp(self._s * g - 0.5 * self._s**2)

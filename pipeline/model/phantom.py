@@ -33,7 +33,14 @@ from scipy import ndimage
 from ..core.config import PhantomConfig
 from ..core.errors import ConfigError
 from ..core.schema import REQUIRED_ROIS
-from .anatomy import AnatomyConfig, Tumour, anatomy_config, cylinder_rho, ellipsoid_rho
+from .anatomy import (
+    AnatomyConfig,
+    LungTexture,
+    Tumour,
+    anatomy_config,
+    cylinder_rho,
+    ellipsoid_rho,
+)
 from .calibration import calibrate
 from .deformation import forward, inverse, make_deformation, motion_of
 from .geometry import Grid, box_indices
@@ -71,6 +78,9 @@ class Phantom:
         Amplitudes beyond phase 0's (end-inhale, 0.9) of the extra phases N_PHASES,
         N_PHASES + 1, ... (``ipao generate --extra-amplitudes``, docs/method.md §3.7); each is
         the phantom deformed to that amplitude on the falling half, as phase 0.
+    lung_texture : LungTexture or None
+        The lung parenchyma's relative density as a function of the material point
+        (``anatomy.lung_texture_sd > 0``), or None for the smooth lung.
     """
 
     name: str
@@ -81,6 +91,7 @@ class Phantom:
     reference_phase: int = 0
     calibration: dict = field(default_factory=dict)
     extra_amplitudes: tuple = ()
+    lung_texture: LungTexture | None = None
     _cache: dict = field(default_factory=dict, repr=False)
 
     def phase_state(self, s: int) -> tuple[float, bool]:
@@ -160,7 +171,10 @@ class Phantom:
         d = np.full(len(X), A.density_air)
         d[r["body"]] = A.density_soft_tissue
         lung = r["right lung"] | r["left lung"]
-        d[lung] = A.density_lung if jacobian is None else A.density_lung / jacobian[lung]
+        rho = A.density_lung
+        if self.lung_texture is not None:
+            rho = rho * self.lung_texture(X[lung])
+        d[lung] = rho if jacobian is None else rho / jacobian[lung]
         d[r["liver"]] = A.density_liver
         d[r["heart"]] = A.density_heart
         d[r["esophagus"]] = A.density_esophagus
@@ -328,6 +342,18 @@ def _make_grid(A: AnatomyConfig) -> Grid:
     return Grid(shape=shape, voxel_size_cm=h, origin_cm=origin)
 
 
+def _lung_texture(A: AnatomyConfig, grid: Grid) -> LungTexture | None:
+    """The lung texture of ``[anatomy]``, on a lattice covering the grid and 1 cm around it
+    (material points of the grid's voxels lie outside it only near its faces, far from lung)."""
+    if A.lung_texture_sd <= 0.0:
+        return None
+    h = grid.voxel_size_cm
+    lo = np.asarray(grid.origin_cm, float) - 1.0
+    hi = lo + 2.0 + h * (np.asarray(grid.shape, float) - 1.0)
+    return LungTexture(A.lung_texture_sd, A.lung_texture_length_cm, A.lung_texture_seed,
+                       lo, hi, 0.5 * h)
+
+
 def min_jacobian(ph: Phantom) -> float:
     """Smallest det grad phi over the grid's movable voxels (as material points) and the 10
     phases; the deformation is invertible iff it is positive."""
@@ -357,7 +383,7 @@ def build_phantom(cfg: PhantomConfig, reference_phase: int | None = None,
     deform = make_deformation(A, A.motion_scale_cm)
     ref = A.reference_phase if reference_phase is None else int(reference_phase)
     ph = Phantom(name=cfg.name, grid=grid, anatomy=A, tumour=tumour, deformation=deform,
-                 reference_phase=ref)
+                 reference_phase=ref, lung_texture=_lung_texture(A, grid))
     if A.calibrate:
         ph.calibration = calibrate(ph, cfg.patient.ctv_volume_cm3, cfg.patient.motion_cm)
     else:
