@@ -194,8 +194,9 @@ class LungTexture:
     smoothed by a Gaussian kernel), so ``tau`` has mean 1, standard deviation ``sd`` and is
     positive. Its integral scale along a line, ``ell = integral of corr(r) dr``, sets the
     spread of the depth collected over a lung path of length ``L >> ell``:
-    ``sd_WEPL ~ rho_lung RSP sd sqrt(L ell)`` (for ``sd`` small; test_phantom checks it on
-    the lattice). The texture is defined in the undeformed configuration and moves with the
+    ``sd_WEPL ~ RSP_lung sd sqrt(L ell)`` (for ``sd`` small, RSP nearly proportional to density
+    around lung; test_phantom checks it on the lattice, :mod:`ipao.dose.depth_spread` on the
+    dose engine's ray tracing). The texture is defined in the undeformed configuration and moves with the
     tissue; the density of a phase is ``density_lung tau(X) / det grad phi``, so the lung's
     mass stays conserved.
 
