@@ -122,3 +122,39 @@ def test_incremental_rest_dose_equals_straightforward(tiny_planned):
         np.testing.assert_allclose(out[0].weights, out[1].weights, rtol=1e-7, atol=1e-9)
         np.testing.assert_allclose(out[0].dose, out[1].dose, rtol=1e-7, atol=1e-10)
         np.testing.assert_array_equal(out[0].phases, out[1].phases)
+
+
+def test_plan_made_with_another_budget_is_named(tiny_planned, tmp_path):
+    """A plan optimized with a non-study budget (here the 4DRO start, relabelled) gets a
+    warning line naming the plan, its budget and that IPAO starts from it; the study's plans
+    get none."""
+    import dataclasses
+    import logging
+    import shutil
+
+    from ipao.core.store import write_plan
+    from ipao.evaluate.runner import _plan_digest
+
+    path = tmp_path / "tiny.h5"
+    shutil.copyfile(tiny_planned, path)
+    plan = read_plan(tiny_planned, "4dro")
+    n = read_spot_data(path, matrices=False).n_spots
+    seen: list[str] = []
+
+    class Catch(logging.Handler):
+        def emit(self, record):
+            seen.append(record.getMessage())
+
+    log = logging.getLogger("ipao")
+    handler = Catch(logging.WARNING)
+    log.addHandler(handler)
+    try:
+        write_plan(path, plan)
+        _plan_digest(str(path), ("ipao",), n, CFG.min_spot_weight_mu)
+        assert seen == []
+        write_plan(path, dataclasses.replace(plan, attrs={**plan.attrs, "budget": "converge"}))
+        _plan_digest(str(path), ("4dro", "ipao"), n, CFG.min_spot_weight_mu)
+    finally:
+        log.removeHandler(handler)
+    assert len(seen) == 1, seen
+    assert "'4dro' (IPAO starts from it)" in seen[0] and "budget 'converge'" in seen[0]

@@ -346,10 +346,16 @@ def _irregular_columns(scen: BreathingScenario) -> dict[str, np.ndarray]:
 def _plan_digest(spot_file: str, methods: tuple[str, ...], n_spots: int,
                  min_weight: float, ipao_start: str = "4dro") -> dict[str, str]:
     """Hash of every plan the run uses (weights and spot set); refuses plans with weights below
-    the minimum on their spot set."""
+    the minimum on their spot set, and warns about a plan made with another budget than the
+    study's (its rows, and IPAO's when it is IPAO's start, are then not the study's)."""
     out = {}
     for m in sorted(set(ipao_start if x == "ipao" else x for x in methods)):
         plan = read_plan(spot_file, m, n_spots)
+        budget = str(plan.attrs.get("budget", "study"))
+        if budget != "study":
+            role = " (IPAO starts from it)" if m == ipao_start and "ipao" in methods else ""
+            log.warning("%s: plan '%s'%s was optimized with budget '%s', not the study's",
+                        spot_file, m, role, budget)
         w = plan.weights[plan.spot_index]
         if w.min() < min_weight * (1.0 - 1e-9):
             raise IpaoError(f"{spot_file}: plan '{m}' has {int((w < min_weight).sum())} weights below "
