@@ -9,8 +9,9 @@ import pytest
 
 from ipao.core.config import load_phantom_config
 from ipao.core.errors import IpaoError
-from ipao.dose.depth_spread import depth_spread, textured
+from ipao.dose.depth_spread import depth_spread
 from ipao.dose.plan_geometry import plan_config
+from ipao.model.anatomy import with_lung_texture
 from ipao.model.phantom import build_phantom
 
 
@@ -29,8 +30,8 @@ def test_depth_spread_grows_with_the_texture_sd(tiny_cfg):
     smooth = build_phantom(tiny_cfg)
     angles = plan_config(tiny_cfg).gantry_deg
     ref = smooth.reference_phase
-    lo = depth_spread(smooth, build_phantom(textured(tiny_cfg, 0.1)), angles, ref)
-    hi = depth_spread(smooth, build_phantom(textured(tiny_cfg, 0.2)), angles, ref)
+    lo = depth_spread(smooth, build_phantom(with_lung_texture(tiny_cfg, 0.1)), angles, ref)
+    hi = depth_spread(smooth, build_phantom(with_lung_texture(tiny_cfg, 0.2)), angles, ref)
     for a, b in zip(lo, hi, strict=True):
         assert a["lung_path_cm_median"] > 1.0            # the rays cross lung
         assert a["wepl_spread_cm"] > 0.005

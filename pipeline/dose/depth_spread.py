@@ -19,14 +19,14 @@ Units: cm (WEPL in cm of water).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from ..core.config import PhantomConfig, load_phantom_config
+from ..core.config import load_phantom_config
 from ..core.errors import IpaoError
+from ..model.anatomy import with_lung_texture
 from ..model.phantom import Phantom, build_phantom
 from .raytrace import wepl_at_points
 from .rsp import rsp_from_density
@@ -34,11 +34,6 @@ from .rsp import rsp_from_density
 COLUMNS = ("phantom", "field_deg", "phase", "lung_texture_sd", "lung_texture_length_cm",
            "ctv_voxels", "lung_path_cm_median", "wepl_smooth_cm_median", "wepl_shift_cm_mean",
            "wepl_spread_cm", "wepl_spread_predicted_cm", "spread_ratio")
-
-
-def textured(cfg: PhantomConfig, sd: float) -> PhantomConfig:
-    """``cfg`` with ``anatomy.lung_texture_sd = sd`` (everything else, the name too, kept)."""
-    return dataclasses.replace(cfg, anatomy={**cfg.anatomy, "lung_texture_sd": float(sd)})
 
 
 def depth_spread(smooth: Phantom, tex: Phantom, gantry_deg, phase: int) -> list[dict]:
@@ -62,9 +57,8 @@ def depth_spread(smooth: Phantom, tex: Phantom, gantry_deg, phase: int) -> list[
     if tex.lung_texture is None:
         raise IpaoError("depth_spread: the textured phantom has no lung texture (sd = 0)")
     grid = smooth.grid
-    ctv = smooth.roi_masks(phase, include_itv=False)["CTV"].ravel()
-    pts = grid.centres(np.flatnonzero(ctv))
     m = smooth.roi_masks(phase, include_itv=False)
+    pts = grid.centres(np.flatnonzero(m["CTV"].ravel()))
     lung = (m["right lung"] | m["left lung"]) & ~m["CTV"]
     rsp_s = rsp_from_density(smooth.density(phase))
     rsp_t = rsp_from_density(tex.density(phase))
@@ -104,15 +98,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if not 0.0 < args.lung_texture <= 1.0:
             raise IpaoError(f"--lung-texture must be in (0, 1], got {args.lung_texture}")
+        if args.phase is not None and not 0 <= args.phase < 10:
+            raise IpaoError(f"--phase must be in 0-9, got {args.phase}")
         import pandas as pd
         rows = []
         for name in args.phantoms:
             cfg = load_phantom_config(name)
             smooth = build_phantom(cfg)
-            tex = build_phantom(textured(cfg, args.lung_texture))
-            phase = smooth.reference_phase if args.phase is None else int(args.phase)
-            if not 0 <= phase < 10:
-                raise IpaoError(f"--phase must be in 0-9, got {phase}")
+            tex = build_phantom(with_lung_texture(cfg, args.lung_texture))
+            phase = smooth.reference_phase if args.phase is None else args.phase
             angles = plan_config(cfg).gantry_deg
             rows += [{"phantom": cfg.name, **r} for r in depth_spread(smooth, tex, angles, phase)]
         table = pd.DataFrame(rows, columns=list(COLUMNS))

@@ -19,6 +19,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..core.config import PhantomConfig, config_hash, load_phantom_config
+from ..model.anatomy import with_lung_texture
 from ..model.motion import N_PHASES
 from ..model.phantom import DOSE_ROIS, Phantom, build_phantom
 from .influence import DEFAULT_REL_CUTOFF
@@ -269,9 +270,7 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
     rel_cutoff = DEFAULT_REL_CUTOFF if rel_cutoff is None else float(rel_cutoff)
     cfg = name_or_cfg if isinstance(name_or_cfg, PhantomConfig) else load_phantom_config(name_or_cfg)
     if lung_texture_sd is not None:
-        # the phantom keeps its name (so its scenarios and seeds are the smooth phantom's)
-        cfg = dataclasses.replace(cfg, anatomy={**cfg.anatomy,
-                                                "lung_texture_sd": float(lung_texture_sd)})
+        cfg = with_lung_texture(cfg, lung_texture_sd)
     bm = beam_model if beam_model is not None else load_default_beam_model()
     factor = float(motion_factor)
     phantom = build_phantom(cfg, reference_phase=reference_phase, motion_factor=factor)

@@ -14,7 +14,7 @@ g/cm^3.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -111,6 +111,12 @@ class AnatomyConfig:
 def anatomy_config(cfg: PhantomConfig) -> AnatomyConfig:
     """Validate the ``[anatomy]`` table of a phantom configuration."""
     return build(AnatomyConfig, dict(cfg.anatomy), cfg.source or cfg.name, "anatomy.")
+
+
+def with_lung_texture(cfg: PhantomConfig, sd: float) -> PhantomConfig:
+    """``cfg`` with ``anatomy.lung_texture_sd = sd``, everything else kept, the name too (so a
+    textured phantom's scenarios and seeds are the smooth phantom's)."""
+    return replace(cfg, anatomy={**cfg.anatomy, "lung_texture_sd": float(sd)})
 
 
 # --------------------------------------------------------------------------------------------
