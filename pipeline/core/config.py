@@ -101,9 +101,10 @@ def phantom_dirs() -> list[Path]:
 
 
 def check(lo: float | None = None, hi: float | None = None, *, choices: tuple | None = None,
-          lo_open: bool = False, doc: str = "") -> dict:
-    """Field metadata: allowed closed range ``[lo, hi]`` (``lo_open`` makes it ``(lo, hi]``)."""
-    return {"lo": lo, "hi": hi, "choices": choices, "lo_open": lo_open, "doc": doc}
+          lo_open: bool = False, doc: str = "", axis: str = "") -> dict:
+    """Field metadata: allowed closed range ``[lo, hi]`` (``lo_open`` makes it ``(lo, hi]``);
+    ``axis``: for a key of :class:`IpaoVariant`, the ablation study's axis it varies."""
+    return {"lo": lo, "hi": hi, "choices": choices, "lo_open": lo_open, "doc": doc, "axis": axis}
 
 
 def _range_text(meta: dict) -> str:
@@ -609,30 +610,50 @@ class IpaoVariant:
     """One row of the IPAO ablation study: the study's controller with some choices changed.
 
     Every key is optional; a missing key keeps the study's choice (docs/method.md §7.5, §8).
+    Each key names the axis of the study it varies (``axis`` in its metadata;
+    :func:`variant_axes`), which the ablation figure colours by.
     """
 
     description: str = ""
     start_plan: str = field(default="4dro", metadata=check(
-        choices=("4dro", "4dro-converge", "ipo", "ipro"), doc="stored plan IPAO starts from"))
-    predictor: str = field(default="study", metadata=check(choices=("study", "oracle", "adaptive-period",
-                                                                     "adaptive")))
-    future_cycles: str = field(default="current", metadata=check(choices=("current", "nominal")))
-    horizon: str = field(default="layer", metadata=check(choices=("layer", "two-layers", "field", "plan")))
-    rest_dose: str = field(default="predicted", metadata=check(choices=("predicted", "occupancy")))
-    first_layer: str = field(default="planned", metadata=check(choices=("planned", "reoptimized")))
+        choices=("4dro", "4dro-converge", "ipo", "ipro"), doc="stored plan IPAO starts from",
+        axis="start plan"))
+    predictor: str = field(default="study", metadata=check(
+        choices=("study", "oracle", "adaptive-period", "adaptive"), axis="predictor"))
+    future_cycles: str = field(default="current", metadata=check(
+        choices=("current", "nominal"), axis="rest-dose model"))
+    horizon: str = field(default="layer", metadata=check(
+        choices=("layer", "two-layers", "field", "plan"), axis="horizon"))
+    rest_dose: str = field(default="predicted", metadata=check(
+        choices=("predicted", "occupancy"), axis="rest-dose model"))
+    first_layer: str = field(default="planned", metadata=check(
+        choices=("planned", "reoptimized"), axis="timing"))
     layer_iterations: int = field(default=-1, metadata=check(
-        -1, 1000, doc="iterations per re-optimization; -1 = the budget's, 0 = to tolerance"))
+        -1, 1000, doc="iterations per re-optimization; -1 = the budget's, 0 = to tolerance",
+        axis="layer problem"))
     layer_phase_spread: float = field(default=0.0, metadata=check(
         0.0, 0.49, doc="robust next layer: probability q of the layer falling one phase early, "
-                       "and q of one phase late; 0 = the point prediction"))
+                       "and q of one phase late; 0 = the point prediction", axis="layer problem"))
     trust_region: float = field(default=0.0, metadata=check(
         0.0, 1e6, doc="unitless weight kappa of a proximal trust region around the layer's "
-                      "weights before the re-optimization; 0 = none"))
+                      "weights before the re-optimization; 0 = none", axis="layer problem"))
     in_horizon: str = field(default="predicted", metadata=check(
-        choices=("predicted", "expected"), doc="phases of the horizon's layers after the next one"))
+        choices=("predicted", "expected"), doc="phases of the horizon's layers after the next one",
+        axis="horizon"))
     retime: int = field(default=0, metadata=check(
         0, 3, doc="re-timing rounds of the next layer: re-predict its phases from the times of "
-                  "its new weights and solve again while a phase changes; 0 = none"))
+                  "its new weights and solve again while a phase changes; 0 = none", axis="timing"))
+
+
+def variant_axes(variant: IpaoVariant) -> tuple[str, ...]:
+    """The axes of the ablation study a variant varies: those of the keys it changes from the
+    study's choice, in the order of the keys; ``()`` for the study's own controller. The future
+    cycles count as the rest-dose model (they set the phases of the dose predicted beyond the
+    next layer), the first layer and the re-timing as timing (when, and on which spot times, a
+    layer is planned)."""
+    axes = [f.metadata["axis"] for f in dataclasses.fields(IpaoVariant)
+            if f.metadata.get("axis") and getattr(variant, f.name) != f.default]
+    return tuple(dict.fromkeys(axes))
 
 
 #: Variants of data/ablations.toml that are named methods (``ipao evaluate -m ipao-NAME``,

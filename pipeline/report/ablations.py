@@ -11,6 +11,7 @@ always on the very same scenarios.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -36,13 +37,17 @@ def _iqr(v: np.ndarray) -> float:
     return float(np.percentile(v, 75) - np.percentile(v, 25))
 
 
-def _variant_order(files: dict) -> list[str]:
-    """The order of data/ablations.toml where known, then the rest alphabetically."""
+def _known_variants() -> dict:
     try:
         from ..core.config import load_ablations
-        known = list(load_ablations())
+        return load_ablations()
     except IpaoError:
-        known = []
+        return {}
+
+
+def _variant_order(files: dict) -> list[str]:
+    """The order of data/ablations.toml where known, then the rest alphabetically."""
+    known = list(_known_variants())
     return [n for n in known if n in files] + sorted(n for n in files if n not in known)
 
 
@@ -136,19 +141,56 @@ def ablation_table(results_dir: str | Path, prescription_gy: float) -> pd.DataFr
     return pd.DataFrame(rows).reindex(columns=COLUMNS)
 
 
+_COUNT_SUFFIX = re.compile(r" \((\d+)\)$")
+
+
+def row_axes(variant: str, known: dict) -> tuple[str, ...]:
+    """The axes of the ablation study a row varies, in :data:`ipao.report.methods.AXIS_ORDER`:
+    ``("study",)`` for the study's controller (``study``, ``study (200)``), the axes of the keys
+    its data/ablations.toml table changes (:func:`ipao.core.config.variant_axes`), ``("other",)``
+    for a variant that file does not define."""
+    from ..core.config import variant_axes
+    from .methods import AXIS_ORDER
+
+    name = _COUNT_SUFFIX.sub("", variant)
+    if name == "study":
+        return ("study",)
+    if name not in known:
+        return ("other",)
+    axes = variant_axes(known[name]) or ("study",)
+    return tuple(sorted(axes, key=AXIS_ORDER.index))
+
+
 def figure_groups(table: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
     """The panels of the ablation figure: one per phantom with its controller variants, then one
     per phantom whose spot data or plans were varied (folders ``<phantom>-<change>``), holding
     those runs and, as their reference, the phantom's study row on the same scenario count.
 
-    Returns ``(title, rows)`` pairs; ``rows`` has a ``label`` column naming each series.
+    Returns ``(title, rows)`` pairs; ``rows`` has a ``label`` column naming each series, an
+    ``axes`` column (:func:`row_axes`; ``("data",)`` for a data run), a ``full`` column (the
+    scenario count of the phantom's study run, to tell rows on fewer scenarios apart), and is
+    ordered by axis: the study's rows first, then one axis after another in
+    :data:`ipao.report.methods.AXIS_ORDER`, the rows that vary two axes last; the order of
+    data/ablations.toml within an axis.
     """
+    from .methods import AXIS_ORDER
+
+    known = _known_variants()
     names = list(dict.fromkeys(table["phantom"]))
     base = [n for n in names if not any(n.startswith(f"{o}-") for o in names if o != n)]
+
+    def full_count(ph: str) -> int:
+        study = table[(table["phantom"] == ph) & (table["variant"] == "study")]
+        return int(study["scenarios"].max() if len(study) else table["scenarios"].max())
+
     groups = []
     for ph in base:
         rows = table[table["phantom"] == ph].copy()
         rows["label"] = rows["variant"]
+        rows["axes"] = [row_axes(v, known) for v in rows["variant"]]
+        rows["full"] = full_count(ph)
+        key = [(len(a) > 1, AXIS_ORDER.index(a[0]), i) for i, a in enumerate(rows["axes"])]
+        rows = rows.iloc[sorted(range(len(rows)), key=key.__getitem__)]
         groups.append((ph, rows))
     for ph in base:
         data = table[table["phantom"].str.startswith(f"{ph}-")].copy()
@@ -156,80 +198,104 @@ def figure_groups(table: pd.DataFrame) -> list[tuple[str, pd.DataFrame]]:
             continue
         data["label"] = data["phantom"] + np.where(data["variant"] == "study", "",
                                                    " " + data["variant"])
+        data["axes"] = [("data",) if v == "study" else ("data", *row_axes(v, known))
+                        for v in data["variant"]]
         counts = set(data["scenarios"])
         ref = table[(table["phantom"] == ph) & table["variant"].str.startswith("study")]
         ref = ref[ref["scenarios"].isin(counts)].copy()
         ref["label"] = ph + " " + ref["variant"]
-        groups.append((f"{ph}: spot data and plans varied", pd.concat([ref, data])))
+        ref["axes"] = [("study",)] * len(ref)
+        rows = pd.concat([ref, data])
+        rows["full"] = full_count(ph)
+        groups.append((f"{ph}: spot data and plans varied", rows))
     return groups
-
-
-def series_colours(labels: list[str]) -> dict[str, tuple]:
-    """A distinct colour for every label (the qualitative tab10 / tab20 maps, evenly spaced hues
-    beyond 20)."""
-    import matplotlib
-
-    n = len(labels)
-    if n <= 10:
-        cols = [matplotlib.colormaps["tab10"](i) for i in range(n)]
-    elif n <= 20:
-        # the saturated half of tab20 first, then the light half: neighbours differ in hue
-        order = list(range(0, 20, 2)) + list(range(1, 20, 2))
-        cols = [matplotlib.colormaps["tab20"](order[i]) for i in range(n)]
-    else:
-        cols = [matplotlib.colors.hsv_to_rgb((i / n, 0.75, 0.8)) for i in range(n)]
-    return {lab: tuple(float(c) for c in col[:3]) for lab, col in zip(labels, cols, strict=True)}
 
 
 METRICS = (("d98_iqr_rel_ipro", "CTV D98 IQR / IPRO's (same scenarios)", 1.0),
            ("d98_p5_minus_ipro", "CTV D98 p5 − IPRO's (points of % prescription)", 0.0))
+#: Bars of rows on fewer scenarios than the study's: hatched in white over the axis colour.
+FEW_HATCH = "///"
 
 
 def ablation_axes(table: pd.DataFrame):
     """The ablation figure, unsaved: ``(figure, [(title, axes of each metric), ...])``.
 
-    One row of panels per group of :func:`figure_groups`, one column per metric; every series
-    of a panel is one bar (one ``barh`` container, labelled) with a colour no other series of
-    the figure has, so a variant keeps its colour from phantom to phantom.
+    One row of panels per group of :func:`figure_groups`, one column per metric. A series is
+    one bar per axis it varies (one ``barh`` container each, labelled with the series, its
+    rectangle's ``gid`` the axis), stacked in the bar's height, in the axis's colour
+    (:data:`ipao.report.methods.AXIS_COLORS`), so colour means the axis throughout the figure; a
+    legend names the axes. The study's rows have IPAO's colour and a bold label; a row on fewer
+    scenarios than the phantom's study run is hatched (:data:`FEW_HATCH`), the count in brackets.
     """
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+
+    from .methods import AXIS_COLORS, AXIS_LABELS, AXIS_ORDER
 
     groups = figure_groups(table)
-    labels = list(dict.fromkeys(lab for _, rows in groups for lab in rows["label"]))
-    colours = series_colours(labels)
     sizes = [len(rows) for _, rows in groups]
-    fig, axes = plt.subplots(len(groups), 2, figsize=(12, 0.3 * sum(sizes) + 1.1 * len(groups) + 0.8),
-                             gridspec_kw={"height_ratios": [s + 1.5 for s in sizes]},
-                             sharex="col", squeeze=False)
+    fig, axes = plt.subplots(len(groups), 2, figsize=(10.5, 0.3 * sum(sizes) + 0.75 * len(groups) + 2.2),
+                             gridspec_kw={"height_ratios": [s + 1.2 for s in sizes], "hspace": 0.04,
+                                          "wspace": 0.03},
+                             sharex="col", squeeze=False, layout="constrained")
     panels = []
-    for (title, rows), row_axes in zip(groups, axes, strict=True):
+    used, fewer = set(), set()
+    height = 0.74
+    for (title, rows), row_axes_ in zip(groups, axes, strict=True):
         y = np.arange(len(rows))
-        for ax, (col, _, ref) in zip(row_axes, METRICS, strict=True):
+        for ax, (col, _, ref) in zip(row_axes_, METRICS, strict=True):
             for yi, (_, r) in zip(y, rows.iterrows(), strict=True):
                 v = float(r[col]) if pd.notna(r[col]) else np.nan
-                ax.barh(yi, 0.0 if np.isnan(v) else v, height=0.7, color=colours[r["label"]],
-                        edgecolor="0.25", linewidth=0.4, label=r["label"])
+                few = int(r["scenarios"]) < int(r["full"])
+                if few:
+                    fewer.add(int(r["full"]))
+                k = len(r["axes"])
+                for i, axis in enumerate(r["axes"]):
+                    used.add(axis)
+                    ax.barh(yi - height / 2 + (i + 0.5) * height / k, 0.0 if np.isnan(v) else v,
+                            height=height / k, color=AXIS_COLORS[axis], edgecolor="0.2",
+                            linewidth=0.5, hatch=FEW_HATCH if few else None, hatchcolor="white",
+                            label=r["label"], gid=axis)
                 if not np.isnan(v):
                     ax.annotate(f"{v:.2f}", (v, yi), xytext=(3 if v >= 0 else -3, 0),
-                                textcoords="offset points", va="center", fontsize=7,
+                                textcoords="offset points", va="center", fontsize=8.5,
                                 ha="left" if v >= 0 else "right")
             ax.axvline(ref, color="0.3", lw=0.8, ls="--")
             ax.grid(axis="x", color="0.9")
             ax.set_axisbelow(True)
-            ax.margins(x=0.1)
+            ax.margins(x=0.12)
             ax.set_ylim(len(rows) - 0.5, -0.5)
             ticks = [lab if lab.endswith(f"({int(n)})") else f"{lab} ({int(n)})"
                      for lab, n in zip(rows["label"], rows["scenarios"], strict=True)]
-            ax.set_yticks(y, ticks if ax is row_axes[0] else [""] * len(rows), fontsize=8)
-            ax.set_title(title if ax is row_axes[0] else "", loc="left", fontsize=10)
-        panels.append((title, list(row_axes)))
+            ax.set_yticks(y, ticks if ax is row_axes_[0] else [""] * len(rows), fontsize=9.5)
+            if ax is row_axes_[0]:
+                for tick, a in zip(ax.get_yticklabels(), rows["axes"], strict=True):
+                    if a == ("study",):
+                        tick.set_fontweight("bold")
+            else:
+                ax.tick_params(axis="y", length=0)
+            ax.set_title(title if ax is row_axes_[0] else "", loc="left", fontsize=11,
+                         fontweight="bold")
+        panels.append((title, list(row_axes_)))
     for ax, (_, xlabel, _) in zip(axes[-1], METRICS, strict=True):
-        ax.set_xlabel(xlabel)
-    fig.suptitle("IPAO ablations, each against IPRO on its own scenarios (scenario count in brackets)",
-                 fontsize=11)
-    fig.tight_layout()
+        ax.set_xlabel(xlabel, fontsize=10)
+        ax.tick_params(axis="x", labelsize=9.5)
+    handles = [Patch(facecolor=AXIS_COLORS[a], edgecolor="0.2", linewidth=0.5, label=AXIS_LABELS[a])
+               for a in AXIS_ORDER if a in used]
+    if fewer:
+        n = f"the study's {fewer.pop()}" if len(fewer) == 1 else "the study's"
+        handles.append(Patch(facecolor="0.55", edgecolor="0.2", linewidth=0.5, hatch=FEW_HATCH,
+                             hatchcolor="white", label=f"hatched: fewer scenarios than {n}"))
+    if any(len(a) > 1 for _, rows in groups for a in rows["axes"]):
+        handles.append(Patch(facecolor="white", edgecolor="white",
+                             label="two colours in one bar: two axes varied together"))
+    # the title is the legend's: a suptitle beside an outside legend overlaps it
+    fig.legend(handles=handles, loc="outside upper center", ncol=2, fontsize=9, frameon=False,
+               title="IPAO ablations, each against IPRO on its own scenarios (count in brackets)\n"
+                     "colour: the axis of the study a row varies; bold: the study's configuration",
+               title_fontsize=11)
     return fig, panels
 
 

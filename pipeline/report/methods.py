@@ -3,6 +3,12 @@
 A row's label is its method, with the predictor appended for IPAO runs with a non-study
 predictor (:func:`method_label`); :data:`METHOD_ORDER` is the order of rows and legends,
 :data:`LABELS` the long names, :data:`COLORS` one colour per label.
+
+The ablation figure colours each row by the axis of the study it varies (the axes are named
+with the keys of ``ipao.core.config.IpaoVariant``; ``data`` is a whole study run on other spot
+data or plans): :data:`AXIS_ORDER`, :data:`AXIS_LABELS`, :data:`AXIS_COLORS`. The study's own
+controller has IPAO's colour, the predictor the oracle's and the horizon IPAO-field's, so the
+ablation figure and the method figures agree.
 """
 
 from __future__ import annotations
@@ -13,6 +19,19 @@ LABELS = {"4dro": "4DRO", "ipo": "IPO", "ipro": "IPRO", "ipao": "IPAO",
           "ipao-oracle": "IPAO (oracle)", "ipao-adaptive-period": "IPAO (adaptive period)"}
 COLORS = {"4dro": "#4c72b0", "ipo": "#dd8452", "ipro": "#55a868", "ipao": "#c44e52",
           "ipao-field": "#da8bc3", "ipao-oracle": "#8172b3", "ipao-adaptive-period": "#937860"}
+
+AXIS_ORDER = ["study", "predictor", "horizon", "start plan", "rest-dose model", "timing",
+              "layer problem", "data", "other"]
+AXIS_LABELS = {"study": "the study's IPAO (4DRO start, study predictor, next layer)",
+               "predictor": "predictor", "horizon": "horizon", "start plan": "start plan",
+               "rest-dose model": "rest-dose model (dose beyond the horizon, future cycles)",
+               "timing": "timing (re-timing, first layer)",
+               "layer problem": "layer problem (robust layer, trust region, iterations)",
+               "data": "data (spot data or plans changed)", "other": "not in data/ablations.toml"}
+AXIS_COLORS = {"study": COLORS["ipao"], "predictor": COLORS["ipao-oracle"],
+               "horizon": COLORS["ipao-field"], "start plan": "#55a868",
+               "rest-dose model": "#dd8452", "timing": "#64b5cd", "layer problem": "#ccb974",
+               "data": "#4c72b0", "other": "#8c8c8c"}
 
 
 def method_label(method: str, predictor: str) -> str:
