@@ -92,7 +92,7 @@ bench-dicom: $(STAMP)
 ROUNDTRIP_PHANTOM ?= P101
 ROUNDTRIP_SCENARIOS ?= 20
 dicom-roundtrip: $(STAMP)
-	$(BIN)/python -m ipao.dicom_roundtrip --phantom $(ROUNDTRIP_PHANTOM) \
+	$(BIN)/python -m ipao.dicom.roundtrip --phantom $(ROUNDTRIP_PHANTOM) \
 		--scenarios $(ROUNDTRIP_SCENARIOS) --workers 1
 
 lint: $(STAMP)

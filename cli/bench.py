@@ -42,8 +42,8 @@ def bench(
         raise IpaoError("--field-scenarios must be in 0..--scenarios and --max-field-clarabel >= 0")
     check_output_path(out, inputs=[spot_file, config], what="--out")
     if dicom:
-        from ipao.bench_dicom import require_dicom_extra
         from ipao.core.config import load_phantom_config
+        from ipao.dicom.bench import require_dicom_extra
         require_dicom_extra()  # before minutes of work
         load_phantom_config(dicom_phantom)
     rep = {}
@@ -52,13 +52,13 @@ def bench(
                         field_scenarios=field_scenarios, max_field_clarabel=max_field_clarabel)
     if dicom:
         from ipao.bench import machine
-        from ipao.bench_dicom import run_dicom_bench
+        from ipao.dicom.bench import run_dicom_bench
         rep.setdefault("machine", machine())
         rep["dicom_import"] = run_dicom_bench(dicom_phantom, progress=typer.echo)
     write_bench(rep, out)
     if solvers:
         typer.echo(format_bench(rep))
     if dicom:
-        from ipao.bench_dicom import format_dicom_bench
+        from ipao.dicom.bench import format_dicom_bench
         typer.echo(format_dicom_bench(rep["dicom_import"]))
     typer.echo(f"\nwrote {out}")

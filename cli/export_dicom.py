@@ -24,8 +24,8 @@ def export_dicom(
     the reference phase (layout: docs/data-format.md, "DICOM")."""
     from ipao.core.config import config_hash, load_phantom_config
     from ipao.core.errors import IpaoError
-    from ipao.model.dicom_export import export_phantom_dicom
-    from ipao.model.hu_calibration import load_calibration
+    from ipao.dicom.export import export_phantom_dicom
+    from ipao.dicom.hu_calibration import load_calibration
     from ipao.model.phantom import build_phantom
 
     cfg = load_phantom_config(phantom)

@@ -31,7 +31,7 @@ def import_dicom(
     docs/data-format.md). Bad input is refused in one line and nothing is written."""
     from ipao.core.config import output_data_dir
     from ipao.core.errors import IpaoError
-    from ipao.dose.dicom_import import import_dicom as run
+    from ipao.dicom.spot_import import import_dicom as run
 
     out = out if out is not None else output_data_dir()
     if out.exists() and not out.is_dir():

@@ -8,7 +8,10 @@ The pipeline, in the order data flows (each subpackage may import only those bef
     optimize  objectives, problems, solvers; 4DRO, IPO, IPRO; the IPAO controller (ipao optimize)
     evaluate  scenario replay, metrics, the evaluate stage and its executors (ipao evaluate)
     report    tables and figures (ipao report)
+    dicom     the edge: DICOM 4DCT in (ipao import) and a phantom out (ipao export-dicom)
 
-Drivers on top: :mod:`ipao.bench`, :mod:`ipao.reproduce` and the command line, :mod:`ipao.cli`.
+Drivers on top: :mod:`ipao.bench`, :mod:`ipao.reproduce`, :mod:`ipao.beyond` (and the DICOM
+round trip and bench, :mod:`ipao.dicom.roundtrip`, :mod:`ipao.dicom.bench`) and the command
+line, :mod:`ipao.cli`.
 The method is docs/method.md; the architecture docs/architecture.md.
 """

@@ -17,9 +17,9 @@ from typer.testing import CliRunner  # noqa: E402
 from ipao.cli.main import app  # noqa: E402
 from ipao.core.config import config_hash, load_phantom_config  # noqa: E402
 from ipao.core.errors import ConfigError, IpaoError  # noqa: E402
-from ipao.model.contours import fill_contours, mask_contours, polygon_area  # noqa: E402
-from ipao.model.dicom_read import phase_of_description  # noqa: E402
-from ipao.model.hu_calibration import load_calibration  # noqa: E402
+from ipao.dicom.contours import fill_contours, mask_contours, polygon_area  # noqa: E402
+from ipao.dicom.hu_calibration import load_calibration  # noqa: E402
+from ipao.dicom.read import phase_of_description  # noqa: E402
 
 FAST_IMPORT = """
 [registration]
@@ -36,7 +36,7 @@ def tiny_phantom():
 
 @pytest.fixture(scope="module")
 def exported(tiny_phantom, tmp_path_factory):
-    from ipao.model.dicom_export import export_phantom_dicom
+    from ipao.dicom.export import export_phantom_dicom
     cfg, ph = tiny_phantom
     out = tmp_path_factory.mktemp("dicom") / "tiny_dicom"
     report = export_phantom_dicom(ph, out, load_calibration(), identity=config_hash(cfg))
@@ -50,7 +50,7 @@ def exported(tiny_phantom, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def imported(exported, tmp_path_factory):
-    from ipao.dose.dicom_import import import_dicom
+    from ipao.dicom.spot_import import import_dicom
     src, _ = exported
     work = tmp_path_factory.mktemp("imported")
     cfg = work / "import.toml"
@@ -120,7 +120,7 @@ def test_export_writes_ten_series_and_a_structure_set(exported, tiny_phantom):
 
 
 def test_export_refuses_a_non_empty_directory(tiny_phantom, tmp_path):
-    from ipao.model.dicom_export import export_phantom_dicom
+    from ipao.dicom.export import export_phantom_dicom
     _, ph = tiny_phantom
     (tmp_path / "keep.txt").write_text("x")
     with pytest.raises(IpaoError, match="not an empty directory"):
@@ -276,7 +276,7 @@ def test_export_dicom_cli_refuses_an_unknown_phantom(tmp_path):
 # ---- registration domain: clinical grids cropped and coarsened --------------------------------
 
 def test_registration_domain_crops_to_the_body_then_drops_fine_levels():
-    from ipao.model.registration import RegistrationConfig, _levels, registration_domain
+    from ipao.dicom.registration import RegistrationConfig, _levels, registration_domain
     body = np.zeros((100, 80, 60), bool)
     body[30:60, 20:50, 10:50] = True
     sp = (3.0, 3.0, 3.0)
@@ -298,8 +298,8 @@ def test_registration_without_its_finest_level_still_follows_the_motion(exported
     """The path a clinical grid takes (the finest level left out, the shrink-2 field
     upsampled) on tiny: less exact than the whole registration (0.75 / 1.29 mm), still within
     1 mm mean and 2 mm p95 inside the ITV while the tumour moves > 5 mm."""
-    from ipao.dicom_roundtrip import registration_error_mm
-    from ipao.dose.dicom_import import import_dicom
+    from ipao.dicom.roundtrip import registration_error_mm
+    from ipao.dicom.spot_import import import_dicom
     src, _ = exported
     _, ph = tiny_phantom
     cfg = tmp_path / "import.toml"
@@ -323,7 +323,7 @@ def test_clinical_slices_interpolate_the_phantom_onto_the_clinical_grid(tiny_pha
     interpolated at its centre (air outside the phantom in-plane)."""
     from scipy import ndimage
 
-    from ipao.bench_dicom import _clinical_slices
+    from ipao.dicom.bench import _clinical_slices
     _, ph = tiny_phantom
     cal = load_calibration()
     slices, origin, z_mm, _ = _clinical_slices(ph, cal, (96, 80, 30), 3.1, 6.5)

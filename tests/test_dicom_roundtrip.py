@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ipao.dicom_roundtrip import d98_summary, main, roundtrip_table
+from ipao.dicom.roundtrip import d98_summary, main, roundtrip_table
 
 
 def _anatomy(imported_ctv=30.0, mean_mm=0.9, p95_mm=1.8):

@@ -9,8 +9,8 @@ and <= 6 GB. No such patient ships with ipao, so the benchmark builds one:
    (a 500 mm field of view at 512 x 0.977 mm) and ``slice_mm`` between slices, centred on the
    phantom, air outside it in-plane and its edge slices repeated beyond it in z; the
    structure set gets the phantom's outlines, each CT slice those of the nearest phantom
-   slice. Written with :func:`ipao.model.dicom_export.write_4dct` into a temporary folder.
-2. the import, as ``ipao import`` runs it (:func:`ipao.dose.dicom_import.import_dicom`, the
+   slice. Written with :func:`ipao.dicom.export.write_4dct` into a temporary folder.
+2. the import, as ``ipao import`` runs it (:func:`ipao.dicom.spot_import.import_dicom`, the
    packaged import configuration with ``[grid] voxel_size_cm`` = ``voxel_size_cm``, since a
    clinical CT's voxels are not cubes), through the dose matrices, in a fresh process so that
    its peak memory is its own. Reported: wall time of reading, of the ROIs + resampling, of
@@ -36,8 +36,8 @@ BUDGET_MB = 6144.0
 
 def require_dicom_extra() -> None:
     """One-line error unless pydicom and SimpleITK (the ``dicom`` extra) are installed."""
-    from .model.dicom_read import _pydicom
-    from .model.registration import _sitk
+    from .read import _pydicom
+    from .registration import _sitk
     _pydicom()
     _sitk()
 
@@ -75,9 +75,9 @@ def _clinical_slices(phantom, calibration, shape, pixel_mm, slice_mm):
 def write_clinical_4dct(out_dir: Path, phantom, calibration, shape=CLINICAL_SHAPE,
                         pixel_mm: float = 500.0 / 512, slice_mm: float = 2.5):
     """The synthetic clinical-size 4DCT of the module docstring, written into ``out_dir``."""
-    from .core.store import N_PHASES
-    from .model.contours import mask_contours
-    from .model.dicom_export import EXPORT_ROIS, write_4dct
+    from ..core.store import N_PHASES
+    from .contours import mask_contours
+    from .export import EXPORT_ROIS, write_4dct
 
     slices, origin, z_mm, nearest = _clinical_slices(phantom, calibration, shape, pixel_mm,
                                                      slice_mm)
@@ -110,9 +110,9 @@ def read_floor_s(dicom_dir: Path) -> float:
 
 def _import_child(dicom_dir: str, patient_toml: str, out_dir: str, import_toml: str) -> dict:
     """The import in a fresh process: stage times and this process's peak memory."""
-    from .bench import _vm_hwm_mb
-    from .core.blas import pin_blas_threads
-    from .dose.dicom_import import import_dicom
+    from ..bench import _vm_hwm_mb
+    from ..core.blas import pin_blas_threads
+    from .spot_import import import_dicom
 
     pin_blas_threads()
     t0 = time.perf_counter()
@@ -138,10 +138,10 @@ def run_dicom_bench(phantom_name: str = "P101", shape=CLINICAL_SHAPE, voxel_size
     ``shape`` CT voxels, pixels of ``fov_mm / shape[0]``, slices ``slice_mm`` apart; the
     import resamples to cubes of ``voxel_size_cm``."""
     pixel_mm = fov_mm / shape[0]
-    from .bench import _in_subprocess, machine
-    from .core.config import load_phantom_config
-    from .model.hu_calibration import load_calibration
-    from .model.phantom import build_phantom
+    from ..bench import _in_subprocess, machine
+    from ..core.config import load_phantom_config
+    from ..model.phantom import build_phantom
+    from .hu_calibration import load_calibration
 
     cfg = load_phantom_config(phantom_name)
     cal = load_calibration()

@@ -1,15 +1,15 @@
 """``make dicom-roundtrip``: a phantom through DICOM and back, and the study on both (issue 25).
 
-    python -m ipao.dicom_roundtrip [--phantom P101] [--scenarios 20] [--workers 1]
+    python -m ipao.dicom.roundtrip [--phantom P101] [--scenarios 20] [--workers 1]
                                    [--work data/dicom_roundtrip] [--results results]
 
 Stages (each skipped when its inputs, command and the sources are unchanged, as in
 :mod:`ipao.reproduce`), in ``--work``:
 
 1. ``ipao generate`` the phantom -> ``phantom/<name>.h5`` (the phantom's own spot data);
-2. export it as DICOM (:func:`ipao.model.dicom_export.export_phantom_dicom`) -> ``dicom/``;
+2. export it as DICOM (:func:`ipao.dicom.export.export_phantom_dicom`) -> ``dicom/``;
 3. import that DICOM with the phantom's own TOML as the patient TOML and the packaged import
-   configuration, or ``--import-config``'s (:func:`ipao.dose.dicom_import.import_dicom`) ->
+   configuration, or ``--import-config``'s (:func:`ipao.dicom.spot_import.import_dicom`) ->
    ``imported/<name>.h5``;
    beside it ``imported/anatomy.json``: the ROI volumes of both and the registration's
    displacement against the phantom's known deformation inside the phantom's ITV
@@ -38,9 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .core.config import data_file, load_experiment_config, phantom_config_path
-from .core.provenance import source_fingerprint
-from .reproduce import Stage, plan_files, run_stages
+from ..core.config import data_file, load_experiment_config, phantom_config_path
+from ..core.provenance import source_fingerprint
+from ..reproduce import Stage, plan_files, run_stages
 
 METHODS = ("4dro", "ipo", "ipro", "ipao")
 #: ROIs whose volumes are compared (the import derives CTV+1cm and healthy lung itself).
@@ -57,7 +57,7 @@ def registration_error_mm(phantom, patient) -> dict:
     ----------
     phantom : ipao.model.phantom.Phantom
         The phantom the DICOM was exported from (its ``pull_points`` are exact).
-    patient : ipao.model.dicom_anatomy.ImportedPatient
+    patient : ipao.dicom.anatomy.ImportedPatient
         The import of that DICOM (pull maps from the registration).
 
     Returns
@@ -148,16 +148,16 @@ def _stages(phantom: str, n: int, workers: int, work: Path, cache: dict,
 
     def build():
         if "phantom" not in cache:
-            from .core.config import load_phantom_config
-            from .model.phantom import build_phantom
+            from ..core.config import load_phantom_config
+            from ..model.phantom import build_phantom
             cfg = load_phantom_config(phantom)
             cache["config"], cache["phantom"] = cfg, build_phantom(cfg)
         return cache["config"], cache["phantom"]
 
     def export():
-        from .core.config import config_hash
-        from .model.dicom_export import export_phantom_dicom
-        from .model.hu_calibration import load_calibration
+        from ..core.config import config_hash
+        from .export import export_phantom_dicom
+        from .hu_calibration import load_calibration
         cfg, ph = build()
         if dicom.exists():  # the export refuses a non-empty folder: this one is ours
             shutil.rmtree(dicom)
@@ -165,8 +165,8 @@ def _stages(phantom: str, n: int, workers: int, work: Path, cache: dict,
                                    identity=config_hash(cfg)).format_report(), flush=True)
 
     def import_():
-        from .core.atomic import atomic_output
-        from .dose.dicom_import import import_dicom
+        from ..core.atomic import atomic_output
+        from .spot_import import import_dicom
         cfg, ph = build()
         imp_dir.mkdir(parents=True, exist_ok=True)
         _, report = import_dicom(dicom, cfg.source, imp_dir, import_toml=import_config,
@@ -217,7 +217,7 @@ def _stages(phantom: str, n: int, workers: int, work: Path, cache: dict,
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m ipao.dicom_roundtrip",
+    ap = argparse.ArgumentParser(prog="python -m ipao.dicom.roundtrip",
                                  description=__doc__.splitlines()[0])
     ap.add_argument("--phantom", default="P101")
     ap.add_argument("--scenarios", type=int, default=20,
@@ -234,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.scenarios < 1 or args.workers < 1:
         print("error: --scenarios and --workers must be >= 1", file=sys.stderr)
         return 2
-    from .core.errors import IpaoError
+    from ..core.errors import IpaoError
     try:
         phantom_config_path(args.phantom)
     except IpaoError as exc:
@@ -253,9 +253,9 @@ def main(argv: list[str] | None = None) -> int:
     if rc != 0:
         return rc
 
-    from .bench import machine, peak_memory_mb
-    from .core.atomic import atomic_output, write_frame_atomic
-    from .core.provenance import git_commit
+    from ..bench import machine, peak_memory_mb
+    from ..core.atomic import atomic_output, write_frame_atomic
+    from ..core.provenance import git_commit
 
     cfg = load_experiment_config(data_file("experiment.toml"))
     anatomy = json.loads((work / "imported" / "anatomy.json").read_text())
@@ -264,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     table = roundtrip_table(anatomy, d98["phantom"], d98["imported"])
     results = args.results.resolve()
     results.mkdir(parents=True, exist_ok=True)
-    command = "python -m ipao.dicom_roundtrip " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python -m ipao.dicom.roundtrip " + " ".join(argv if argv is not None else sys.argv[1:])
     header = (f"ipao dicom-roundtrip phantom={args.phantom} scenarios={args.scenarios} "
               f"seed={cfg.seeds.evaluation} git={git_commit()}")
     write_frame_atomic(results / "dicom_roundtrip.csv", table.round(4), header)

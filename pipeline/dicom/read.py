@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..core.errors import IpaoError
-from .dicom_export import AXIAL_ORIENTATION
+from .export import AXIAL_ORIENTATION
 
 N_PHASES = 10
 _PERCENT = re.compile(r"(\d{1,3}(?:\.\d+)?)\s*%")

@@ -8,10 +8,10 @@
     RS_reference.dcm             RT Structure Set of the reference phase's ROIs
 
 The CT numbers are the phantom's density of each phase through the inverse of the HU
-calibration (:mod:`ipao.model.hu_calibration`), rounded to integers (signed 16 bit, rescale
+calibration (:mod:`ipao.dicom.hu_calibration`), rounded to integers (signed 16 bit, rescale
 slope 1, intercept 0). All series share one Study and one Frame of Reference; the structure
 set refers to the reference phase's series and holds, per ROI and axial slice, the outlines of
-the ROI mask along the voxel edges (:func:`ipao.model.contours.mask_contours`), so importing
+the ROI mask along the voxel edges (:func:`ipao.dicom.contours.mask_contours`), so importing
 them back gives the voxel masks exactly.
 
 Coordinates: DICOM patient coordinates (mm; +x patient left, +y posterior, +z superior, head

@@ -1,8 +1,8 @@
 """The ``ipao import`` stage: DICOM 4DCT + RT Structure Set + plan TOML -> spot data on disk.
 
-1. :func:`ipao.model.dicom_read.read_4dct` reads and checks the 10 phase series and the
+1. :func:`ipao.dicom.read.read_4dct` reads and checks the 10 phase series and the
    structure set (one-line errors, nothing written);
-2. :func:`ipao.model.dicom_anatomy.build_imported_patient` maps and fills the ROIs, reads the
+2. :func:`ipao.dicom.anatomy.build_imported_patient` maps and fills the ROIs, reads the
    CT numbers through the HU calibration and registers the reference phase to every phase
    (the pull maps);
 3. the plan geometry (fields, spot grid, energy layers) and the dose matrices are built as for
@@ -38,15 +38,15 @@ from ..core.config import (
     read_toml,
 )
 from ..core.errors import ConfigError
-from ..model.dicom_anatomy import (
+from ..dose.plan_geometry import PlanConfig
+from .anatomy import (
     MAPPED_ROIS,
     GridConfig,
     ImportedPatient,
     build_imported_patient,
     map_rois,
 )
-from ..model.registration import RegistrationConfig
-from .plan_geometry import PlanConfig
+from .registration import RegistrationConfig
 
 DEFAULT_IMPORT_CONFIG = "dicom_import.toml"
 N_PHASES = 10
@@ -204,12 +204,12 @@ def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str |
     from ..core.atomic import check_output_path
     from ..core.provenance import provenance
     from ..core.store import SpotData, write_spot_data
-    from ..model.dicom_read import read_4dct
-    from ..model.hu_calibration import load_calibration
-    from .beam_model import load_default_beam_model
-    from .generate import phase_matrix
-    from .influence import DEFAULT_REL_CUTOFF
-    from .plan_geometry import build_plan_geometry
+    from ..dose.beam_model import load_default_beam_model
+    from ..dose.generate import phase_matrix
+    from ..dose.influence import DEFAULT_REL_CUTOFF
+    from ..dose.plan_geometry import build_plan_geometry
+    from .hu_calibration import load_calibration
+    from .read import read_4dct
 
     say = progress or (lambda _line: None)
     t0 = time.perf_counter()

@@ -1,10 +1,10 @@
 """A patient's 4D anatomy from a DICOM 4DCT: the stand-in for a phantom in the dose stage.
 
-:func:`build_imported_patient` turns a checked :class:`ipao.model.dicom_read.FourDct` into an
+:func:`build_imported_patient` turns a checked :class:`ipao.dicom.read.FourDct` into an
 :class:`ImportedPatient`, which offers what the plan geometry and the dose engine ask of a
 :class:`ipao.model.phantom.Phantom`: the grid, each phase's density (HU through the
 calibration), the reference phase's ROI masks, the ITV, the CTV centroid and the pull map of
-every phase (from the deformable registration, :mod:`ipao.model.registration`).
+every phase (from the deformable registration, :mod:`ipao.dicom.registration`).
 
 * Grid: the CT's, when its voxels are cubes of ``voxel_size_cm`` (or any cubes, when it is 0);
   else the CT is resampled (trilinear) onto cubes of ``voxel_size_cm`` covering the same
@@ -30,11 +30,11 @@ from scipy import ndimage
 
 from ..core.config import check
 from ..core.errors import IpaoError
+from ..model.geometry import Grid
+from ..model.phantom import expand_mask
 from .contours import fill_contours
-from .dicom_read import FourDct, RoiContours, check_roi
-from .geometry import Grid
 from .hu_calibration import HuCalibration
-from .phantom import expand_mask
+from .read import FourDct, RoiContours, check_roi
 from .registration import RegistrationConfig, RegistrationQuality, register_phases, sample_field
 
 #: ROIs mapped from the structure set; the first four must be there (one lung at least).
