@@ -1,7 +1,9 @@
 """The package's structure, checked by reading every import statement (nothing is imported).
 
-* Dependencies run one way: core -> model -> dose -> optimize -> evaluate -> report -> drivers
-  (bench, reproduce) -> cli.
+* Dependencies run one way: core -> model -> dose -> optimize -> evaluate -> report -> dicom
+  -> drivers (bench, reproduce, beyond, dicom.roundtrip, dicom.bench) -> cli.
+* DICOM sits at the edge: ``ipao.dicom`` may import every package below it, and only the
+  drivers and the command line import it (its own round trip and bench are drivers).
 * No import circle among modules, at any depth (an import inside a function counts: it still
   ties the two modules together).
 * The rooms split out of larger modules keep their boundaries (:data:`BOUNDARIES`), the store
@@ -16,8 +18,10 @@ import ast
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-LAYERS = ["core", "model", "dose", "optimize", "evaluate", "report", "drivers", "cli"]
-DRIVERS = {"bench", "bench_dicom", "reproduce", "beyond", "dicom_roundtrip"}
+LAYERS = ["core", "model", "dose", "optimize", "evaluate", "report", "dicom", "drivers", "cli"]
+#: The drivers, by their name below ``ipao.``: modules that run stages (a dotted name is a
+#: driver inside a subpackage: the DICOM round trip and bench live with the DICOM code).
+DRIVERS = {"bench", "reproduce", "beyond", "dicom.roundtrip", "dicom.bench"}
 #: Where each import package lives in the checkout (``ipao.cli`` is shipped from cli/).
 ROOTS = {"ipao": REPO / "pipeline", "ipao.cli": REPO / "cli"}
 MAX_LINES = 600
@@ -66,7 +70,8 @@ def _layer(module: str) -> int | None:
     parts = module.split(".")
     if parts[0] != "ipao" or len(parts) < 2:
         return None
-    top = "drivers" if parts[1] in DRIVERS else parts[1]
+    top = ("drivers" if parts[1] in DRIVERS or ".".join(parts[1:3]) in DRIVERS
+           else parts[1])
     return LAYERS.index(top) if top in LAYERS else None
 
 
@@ -217,6 +222,43 @@ def test_the_checker_sees_a_violation(tmp_path):
     bad = root / "model" / "_probe_upward.py"
     bad.write_text("from ..optimize import objectives\n")
     assert any(_layer(t) == LAYERS.index("optimize") for _, t in _imports(bad, {"ipao": root}))
+
+
+def _dicom_imported_from_below(files: list[Path], roots: dict[str, Path] = ROOTS) -> list[str]:
+    """Imports of ``ipao.dicom`` by modules outside it and below the drivers."""
+    wrong = []
+    for f in files:
+        me = _module_name(f, roots)
+        mine = _layer(me)
+        if _within(me, "ipao.dicom") or mine is None or mine >= LAYERS.index("drivers"):
+            continue
+        for line, target in _imports(f, roots):
+            if _within(target, "ipao.dicom"):
+                where = f.relative_to(REPO) if f.is_relative_to(REPO) else f
+                wrong.append(f"{where}:{line} imports {target} (only the drivers and the "
+                             "command line may import ipao.dicom)")
+    return wrong
+
+
+def test_only_the_drivers_and_the_cli_import_dicom():
+    """``ipao.dicom`` is the edge: no module below the drivers, outside the package, imports it
+    (said apart from the layer order, so that a reordered LAYERS cannot void it)."""
+    assert all(_layer(f"ipao.{d}") == LAYERS.index("drivers") for d in DRIVERS)
+    assert _layer("ipao.dicom.read") == LAYERS.index("dicom")
+    wrong = _dicom_imported_from_below(_files())
+    assert not wrong, "\n".join(wrong)
+
+
+def test_the_dicom_checker_sees_an_import_from_below(tmp_path):
+    """A dose module importing the DICOM package is caught; a driver importing it is not."""
+    root = tmp_path / "pipeline"
+    for folder in ("dose", "dicom"):
+        (root / folder).mkdir(parents=True)
+    (root / "dose" / "_probe.py").write_text("from ..dicom import read\n")
+    (root / "dicom" / "read.py").write_text("from ..dose import bragg\n")
+    (root / "reproduce.py").write_text("from .dicom.read import x\n")
+    wrong = _dicom_imported_from_below(sorted(root.rglob("*.py")), {"ipao": root})
+    assert len(wrong) == 1 and "_probe.py:1 imports ipao.dicom " in wrong[0], wrong
 
 
 def test_no_import_circle():
