@@ -1,6 +1,6 @@
-"""Which CPU-dependent arithmetic reaches the plans (issue 26 §2; results/README.md, "CPU
-dependence"). Tiny's 4DRO, IPO and IPRO plans are made with numpy's SIMD-dispatched loops
-switched off set by set (``NPY_DISABLE_CPU_FEATURES``) and compared with each other:
+"""Which CPU-dependent arithmetic reaches the plans (issue 26 §2; results/notes/cpu-dependence.md).
+Tiny's 4DRO, IPO and IPRO plans are made with numpy's SIMD-dispatched loops switched off set by
+set (``NPY_DISABLE_CPU_FEATURES``) and compared with each other:
 
 * numpy's AVX2-level loops (``X86_V3``) must not reach the plans: with them off as well as the
   AVX-512 ones, the plans are bit-identical to the plans with only the AVX-512 ones off (on a CPU
@@ -12,7 +12,7 @@ switched off set by set (``NPY_DISABLE_CPU_FEATURES``) and compared with each ot
   boundary changes their problem. 4DRO, with fixed phases, must stay within rounding.
 
 (The other source, the kernel OpenBLAS picks for the BLAS/LAPACK calls inside scipy's L-BFGS-B,
-is documented in results/README.md, not tested here.)"""
+is documented in results/notes/cpu-dependence.md, not tested here.)"""
 
 import os
 import shutil

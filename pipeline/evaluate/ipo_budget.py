@@ -1,5 +1,5 @@
-"""How far the study's IPO budget is from IPO's own optimum (issue 24; results/README.md, "The
-plan horizon, measured").
+"""How far the study's IPO budget is from IPO's own optimum (issue 24;
+results/notes/predictor-vs-horizon.md, "The plan horizon, measured").
 
 IPAO's nominal loss is measured against IPO's nominal plan, made with the source study's budget
 (N = 20 time-structure updates x 10 L-BFGS-B iterations, docs/method.md §7.4). When a controller
