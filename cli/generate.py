@@ -34,6 +34,11 @@ def generate(
         help="Give the lung parenchyma a random density texture of relative standard deviation "
              "SD (0-1; integral scale anatomy.lung_texture_length_cm, default 0.6 cm), a data "
              "ablation on Bragg-peak spread in lung; writes <phantom>-t<SD>.h5."),
+    engine: str = typer.Option(
+        "pencil-v1", "--engine",
+        help="Dose engine: pencil-v1 (default, the published results) or pencil-v2 (geometric "
+             "Fermi-Eyges spread by material, voxel-mean depth dose, 3x3 sub-beams; "
+             "docs/method.md §4.2); a non-default engine writes <phantom>-<engine>.h5."),
     extend: Path = typer.Option(
         None, "--extend",
         help="Add the --extra-amplitudes phases to this existing spot-data file of the phantom "
@@ -54,6 +59,8 @@ def generate(
         raise IpaoError(f"--motion-scale must be a number in [0, 3], got {motion_scale}")
     if lung_texture is not None and not (math.isfinite(lung_texture) and 0.0 <= lung_texture <= 1.0):
         raise IpaoError(f"--lung-texture must be a number in [0, 1], got {lung_texture}")
+    from ipao.dose.engine import engine_options
+    engine_options(engine)  # one-line error for an unknown engine
     from ipao.dose.generate import check_extra_amplitudes
     try:
         extras = [float(v) for v in extra_amplitudes.split(",") if v.strip()]
@@ -67,6 +74,8 @@ def generate(
             raise IpaoError("--extend needs --extra-amplitudes")
         if lung_texture is not None:
             raise IpaoError("--extend adds phases to an existing file; --lung-texture cannot change it")
+        if engine != "pencil-v1":
+            raise IpaoError("--extend uses the file's own dose engine; --engine cannot change it")
         bm = None
         if beam_model is not None:
             from ipao.dose import BeamModel
@@ -76,7 +85,7 @@ def generate(
         return
     out = out if out is not None else output_data_dir()
     from ipao.dose.generate import stem_suffix
-    suffix = stem_suffix(motion_scale, lung_texture)
+    suffix = stem_suffix(motion_scale, lung_texture, engine)
     names = ["P101", "P111", "P114"] if phantom == "all" else [phantom]
     configs = [load_phantom_config(name) for name in names]  # one-line errors for bad names
     if out.exists() and not out.is_dir():
@@ -106,7 +115,7 @@ def generate(
         fig = figures / cfg.name / f"phantom{suffix}.png"
         path, report = generate_phantom(cfg, out, progress=not quiet, figure_path=fig, beam_model=bm,
                                         motion_factor=motion_scale, extra_amplitudes=extras,
-                                        lung_texture_sd=lung_texture)
+                                        lung_texture_sd=lung_texture, engine=engine)
         typer.echo(report.format_report())
         typer.echo(f"  picture {fig}")
         if not all(m.ok for m in report.matches):

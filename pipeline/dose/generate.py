@@ -199,8 +199,9 @@ def dose_rows(phantom: Phantom) -> tuple[np.ndarray, dict[str, np.ndarray], dict
 
 def phase_matrix(phantom: Phantom, plan: PlanGeometry, s: int, voxel_index: np.ndarray,
                  beam_model, rsp: np.ndarray | None = None,
-                 rel_cutoff: float = DEFAULT_REL_CUTOFF) -> sp.csc_array:
-    """Dose-influence matrix of phase ``s`` mapped to the reference phase (rows x spots)."""
+                 rel_cutoff: float = DEFAULT_REL_CUTOFF, engine=None) -> sp.csc_array:
+    """Dose-influence matrix of phase ``s`` mapped to the reference phase (rows x spots), with
+    the dose engine ``engine`` (:func:`ipao.dose.engine.engine_options`; default v1)."""
     from ..dose import field_dose_influence, rsp_from_density
 
     grid = phantom.grid
@@ -212,18 +213,23 @@ def phase_matrix(phantom: Phantom, plan: PlanGeometry, s: int, voxel_index: np.n
         sl = plan.field_slice(f)
         blocks.append(field_dose_influence(
             rsp, grid, float(angle), plan.isocentre_cm, plan.y_cm[sl], plan.z_cm[sl],
-            plan.energy_mev[sl], pts, beam_model, rel_cutoff=rel_cutoff))
+            plan.energy_mev[sl], pts, beam_model, rel_cutoff=rel_cutoff, engine=engine))
     mat = sp.hstack(blocks, format="csc") if len(blocks) > 1 else sp.csc_array(blocks[0])
     mat = sp.csc_array(mat, dtype=np.float32)
     mat.sort_indices()
     return mat
 
 
-def stem_suffix(motion_factor: float = 1.0, lung_texture_sd: float | None = None) -> str:
+def stem_suffix(motion_factor: float = 1.0, lung_texture_sd: float | None = None,
+                engine: str | None = None) -> str:
     """File-name suffix of a data-ablation phantom: ``-m<factor>`` for scaled motion,
-    ``-t<sd>`` for an overridden lung texture, empty for the study phantom."""
+    ``-t<sd>`` for an overridden lung texture, ``-<engine>`` for a dose engine other than the
+    default (:data:`ipao.dose.engine.DEFAULT_ENGINE`), empty for the study phantom."""
+    from .engine import DEFAULT_ENGINE
+
     out = "" if float(motion_factor) == 1.0 else f"-m{float(motion_factor):g}"
-    return out if lung_texture_sd is None else f"{out}-t{float(lung_texture_sd):g}"
+    out = out if lung_texture_sd is None else f"{out}-t{float(lung_texture_sd):g}"
+    return out if engine is None or engine == DEFAULT_ENGINE else f"{out}-{engine}"
 
 
 def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Path,
@@ -232,7 +238,8 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
                      rel_cutoff: float | None = None, motion_factor: float = 1.0,
                      oar_check: bool = True,
                      extra_amplitudes: tuple[float, ...] = (),
-                     lung_texture_sd: float | None = None) -> tuple[Path, GenerateReport]:
+                     lung_texture_sd: float | None = None,
+                     engine: str | None = None) -> tuple[Path, GenerateReport]:
     """Build a phantom and its plan, compute the 10 per-phase dose-influence matrices and write
     ``<out_dir>/<name>.h5``.
 
@@ -255,6 +262,9 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
         (docs/method.md §3.7); the 10 phases are computed exactly as without them
     lung_texture_sd : overrides ``anatomy.lung_texture_sd`` (relative sd of the lung density,
         a data ablation, docs/method.md §2.3); the output is ``<name>-t<sd>.h5`` when given
+    engine : dose engine, ``"pencil-v1"`` (default, the published results) or ``"pencil-v2"``
+        (:mod:`ipao.dose.engine`, docs/method.md §4.2); recorded in the provenance
+        (``dose_engine``); the output is ``<name>-<engine>.h5`` for a non-default engine
 
     Returns
     -------
@@ -264,8 +274,10 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
     from ..core.provenance import provenance
     from ..core.store import SpotData, write_spot_data
     from ..dose import load_default_beam_model, rsp_from_density
+    from .engine import engine_options
 
     t0 = time.perf_counter()
+    eng = engine_options(engine)
     extra_amplitudes = check_extra_amplitudes(extra_amplitudes)
     rel_cutoff = DEFAULT_REL_CUTOFF if rel_cutoff is None else float(rel_cutoff)
     cfg = name_or_cfg if isinstance(name_or_cfg, PhantomConfig) else load_phantom_config(name_or_cfg)
@@ -285,14 +297,15 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
                             calibration=dict(phantom.calibration), motion_factor=factor)
     report.build_seconds = time.perf_counter() - t0
 
-    extra = _extra_phase_matrices(phantom, plan, voxel_index, bm, rel_cutoff, extra_amplitudes)
+    extra = _extra_phase_matrices(phantom, plan, voxel_index, bm, rel_cutoff, extra_amplitudes,
+                                  engine=eng)
 
     prov = {"stage": "generate", "phantom": cfg.name, "phantom_config": str(cfg.source),
             "phantom_config_hash": config_hash(cfg), "beam_model": str(bm.name),
             "beam_model_source": str(bm.source), "rel_cutoff": float(rel_cutoff),
             "isocentre_cm": ",".join(f"{v:.6f}" for v in plan.isocentre_cm),
             "motion_scale_factor": factor,
-            "lung_texture_sd": float(phantom.anatomy.lung_texture_sd)}
+            "lung_texture_sd": float(phantom.anatomy.lung_texture_sd), **eng.provenance()}
     if phantom.lung_texture is not None:
         prov["lung_texture_length_cm"] = float(phantom.anatomy.lung_texture_length_cm)
         prov["lung_texture_seed"] = int(phantom.anatomy.lung_texture_seed)
@@ -322,7 +335,8 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
 
     def compute(s: int):
         ts = time.perf_counter()
-        mat = phase_matrix(phantom, plan, s, voxel_index, bm, rsp=rsp[s], rel_cutoff=rel_cutoff)
+        mat = phase_matrix(phantom, plan, s, voxel_index, bm, rsp=rsp[s], rel_cutoff=rel_cutoff,
+                           engine=eng)
         report.nnz[s] = int(mat.nnz)
         report.phase_seconds[s] = time.perf_counter() - ts
         bar.set_postfix(nnz=f"{mat.nnz:,d}")
@@ -350,7 +364,7 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
             for k, v in report.oar_d2_percent.items():
                 data.provenance[f"uniform_start_nominal_d2_percent_{k.lower()}"] = float(v)
 
-    out = Path(out_dir) / f"{cfg.name}{stem_suffix(factor, lung_texture_sd)}.h5"
+    out = Path(out_dir) / f"{cfg.name}{stem_suffix(factor, lung_texture_sd, eng.name)}.h5"
     path = write_spot_data(out, data, extra_dose=(extra_amplitudes, extra) if extra_amplitudes else None,
                            phases=phases())
     report.path = Path(path)
@@ -382,7 +396,8 @@ def check_extra_amplitudes(values) -> tuple[float, ...]:
 
 
 def _extra_phase_matrices(phantom: Phantom, plan: PlanGeometry, voxel_index: np.ndarray,
-                          beam_model, rel_cutoff: float, amplitudes: tuple[float, ...]) -> list:
+                          beam_model, rel_cutoff: float, amplitudes: tuple[float, ...],
+                          engine=None) -> list:
     """Dose matrices (mapped to the reference phase) of the phantom deformed to each extra
     amplitude (docs/method.md §3.7). A copy of the phantom holds the amplitudes, so the 10
     phases of ``phantom`` stay exactly as they are; the deformation must stay invertible."""
@@ -401,7 +416,8 @@ def _extra_phase_matrices(phantom: Phantom, plan: PlanGeometry, voxel_index: np.
                             f"anatomy (smallest det grad phi {det:.3f} <= 0.05); use a smaller amplitude")
         s = N_PHASES + j
         out.append(phase_matrix(extended, plan, s, voxel_index, beam_model,
-                                rsp=rsp_from_density(extended.density(s)), rel_cutoff=rel_cutoff))
+                                rsp=rsp_from_density(extended.density(s)), rel_cutoff=rel_cutoff,
+                                engine=engine))
     return out
 
 
@@ -430,6 +446,7 @@ def extend_spot_file(spot_file: str | Path, extra_amplitudes, beam_model=None,
                         "from (only files made by `ipao generate` can be extended)") from None
     factor = float(prov.get("motion_scale_factor", 1.0))
     rel_cutoff = float(prov.get("rel_cutoff", DEFAULT_REL_CUTOFF))
+    engine = str(prov.get("dose_engine", "pencil-v1"))  # files before the switch: v1
     bm = beam_model if beam_model is not None else load_default_beam_model()
     phantom = build_phantom(cfg, reference_phase=int(meta.reference_phase), motion_factor=factor)
     rsp = [rsp_from_density(phantom.density(s)) for s in range(N_PHASES)]
@@ -445,5 +462,5 @@ def extend_spot_file(spot_file: str | Path, extra_amplitudes, beam_model=None,
                         "`ipao generate --extra-amplitudes` instead")
     if progress:
         print(f"extend {cfg.name}: {len(amps)} extra phases", flush=True)
-    mats = _extra_phase_matrices(phantom, plan, voxel_index, bm, rel_cutoff, amps)
+    mats = _extra_phase_matrices(phantom, plan, voxel_index, bm, rel_cutoff, amps, engine=engine)
     return add_extra_dose(spot_file, amps, mats)

@@ -23,6 +23,9 @@ deeper than the tabulated range (8 straggling sigmas past the CSDA range) get no
 Implementation: the points are binned on a 2-D BEV grid; a numba kernel (parallel over spots)
 visits the bins overlapping each spot's search square, in three passes (spot maximum, count,
 fill), and sorts each column's row indices.
+
+This is the engine ``pencil-v1``; ``engine="pencil-v2"`` (:mod:`ipao.dose.engine`) adds the
+geometric Fermi–Eyges spread, the voxel mean and sub-beams (:mod:`ipao.dose.influence_v2`).
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ import scipy.sparse as sp
 
 from ..model.geometry import Grid, beam_lateral_axes
 from .beam_model import BeamModel
+from .engine import EngineOptions, engine_options
 from .raytrace import wepl_at_points
 from .tables import TABLE_STEP_CM, pencil_beam_table
 
@@ -156,6 +160,7 @@ def field_dose_influence(
     *,
     wepl_cm: np.ndarray | None = None,
     return_wepl: bool = False,
+    engine: str | EngineOptions | None = None,
 ):
     """Dose per MU of every spot of one field at the given points.
 
@@ -187,6 +192,9 @@ def field_dose_influence(
         None they are ray-traced through ``rsp``.
     return_wepl : bool
         Also return the WEPL used.
+    engine : str or EngineOptions, optional
+        ``"pencil-v1"`` (default, this module's model) or ``"pencil-v2"``
+        (:mod:`ipao.dose.engine`); v2 needs ``rsp`` and ``grid`` (``wepl_cm`` is not allowed).
 
     Returns
     -------
@@ -205,6 +213,15 @@ def field_dose_influence(
         raise ValueError("spot_y_cm, spot_z_cm and spot_energy_mev must have equal lengths")
     if not rel_cutoff >= 0.0 or rel_cutoff >= 1.0:
         raise ValueError(f"rel_cutoff must be in [0, 1), got {rel_cutoff}")
+    opts = engine_options(engine)
+    if not opts.is_v1:
+        if wepl_cm is not None or rsp is None or grid is None:
+            raise ValueError(f"engine {opts.name} needs rsp and grid, not wepl_cm")
+        from .influence_v2 import field_dose_influence_v2
+
+        beam_model.check_energy(energies)
+        return field_dose_influence_v2(rsp, grid, gantry_deg, isocentre_cm, sy, sz, energies,
+                                       pts, beam_model, rel_cutoff, opts, return_wepl)
     if wepl_cm is None:
         if rsp is None or grid is None:
             raise ValueError("rsp and grid are needed when wepl_cm is not given")

@@ -68,6 +68,51 @@ def sigma_mcs_cm(depth_cm, energy_mev: float, step_cm: float = 0.005) -> np.ndar
     return np.interp(np.clip(z, 0.0, None), grid, s)
 
 
+def mcs_moments_on_grid(depth_cm: np.ndarray, energy_mev: float) -> np.ndarray:
+    """Cumulative moments of water's Highland scattering power on a depth grid.
+
+    ``M_n(z) = ∫_0^min(z, R0) z'^n T(z') dz'`` for ``n = 0, 1, 2`` (trapezoid rule on the grid,
+    ``T`` without the logarithmic correction, rad²/cm), constant beyond the CSDA range ``R0``.
+    :func:`sigma_mcs_on_grid` is ``sqrt(z² M0 − 2 z M1 + M2)`` times the correction; the engine
+    ``pencil-v2`` (:mod:`ipao.dose.fermi_eyges`) integrates the same moments in geometric depth.
+
+    Parameters
+    ----------
+    depth_cm : ndarray, shape (n,)
+        Increasing water-equivalent depths with ``depth_cm[0] == 0``, cm.
+    energy_mev : float
+        Initial kinetic energy, MeV.
+
+    Returns
+    -------
+    ndarray, shape (3, n)
+        ``M0`` (rad²), ``M1`` (rad² cm), ``M2`` (rad² cm²).
+    """
+    z = np.asarray(depth_cm, dtype=float)
+    p = BORTFELD_P
+    r0 = float(csda_range_cm(energy_mev))
+    alpha = bortfeld_alpha(energy_mev)
+    zc = np.minimum(z, r0)
+    resid = np.maximum((np.maximum(r0 - zc, 0.0) / alpha) ** (1.0 / p), E_FLOOR_MEV)
+    t = (HIGHLAND_ES_MEV / momentum_velocity_mev(resid)) ** 2 / X0_WATER_CM  # rad²/cm
+    # cumulative moments A_n(z) = ∫_0^z z'^n T dz' by the trapezoid rule
+    dz = np.diff(zc)
+    moments = []
+    for n in range(3):
+        f = zc**n * t
+        moments.append(np.concatenate([[0.0], np.cumsum(0.5 * dz * (f[1:] + f[:-1]))]))
+    return np.stack(moments)
+
+
+def highland_log_correction(thickness_cm) -> np.ndarray:
+    """Highland's factor ``max(1 + log10(L / X0) / 9, 0)`` on the width for a thickness of
+    ``L`` water-equivalent radiation lengths times ``X0_WATER_CM`` (0 where ``L <= 0``)."""
+    zc = np.asarray(thickness_cm, dtype=float)
+    with np.errstate(divide="ignore"):
+        corr = 1.0 + np.log10(np.maximum(zc, 1e-6) / X0_WATER_CM) / 9.0
+    return np.where(zc > 0, np.maximum(corr, 0.0), 0.0)
+
+
 def sigma_mcs_on_grid(depth_cm: np.ndarray, energy_mev: float) -> np.ndarray:
     """sigma_MCS (cm) on an increasing depth grid starting at 0 (fine, <= 0.05 mm steps).
 
@@ -84,22 +129,8 @@ def sigma_mcs_on_grid(depth_cm: np.ndarray, energy_mev: float) -> np.ndarray:
         sigma_MCS, cm; constant beyond the CSDA range.
     """
     z = np.asarray(depth_cm, dtype=float)
-    p = BORTFELD_P
-    r0 = float(csda_range_cm(energy_mev))
-    alpha = bortfeld_alpha(energy_mev)
-    zc = np.minimum(z, r0)
-    resid = np.maximum((np.maximum(r0 - zc, 0.0) / alpha) ** (1.0 / p), E_FLOOR_MEV)
-    t = (HIGHLAND_ES_MEV / momentum_velocity_mev(resid)) ** 2 / X0_WATER_CM  # rad²/cm
-    # cumulative moments A_n(z) = ∫_0^z z'^n T dz' by the trapezoid rule
-    dz = np.diff(zc)
-    moments = []
-    for n in range(3):
-        f = zc**n * t
-        moments.append(np.concatenate([[0.0], np.cumsum(0.5 * dz * (f[1:] + f[:-1]))]))
-    a0, a1, a2 = moments
+    zc = np.minimum(z, float(csda_range_cm(energy_mev)))
+    a0, a1, a2 = mcs_moments_on_grid(z, energy_mev)
     var = zc * zc * a0 - 2.0 * zc * a1 + a2
     var = np.maximum(var, 0.0)
-    with np.errstate(divide="ignore"):
-        corr = 1.0 + np.log10(np.maximum(zc, 1e-6) / X0_WATER_CM) / 9.0
-    corr = np.where(zc > 0, np.maximum(corr, 0.0), 0.0)
-    return np.sqrt(var) * corr
+    return np.sqrt(var) * highland_log_correction(zc)

@@ -15,7 +15,7 @@ import numpy as np
 
 from .beam_model import BeamModel
 from .bragg import bortfeld_idd, range_straggling_sigma_cm
-from .lateral import sigma_mcs_on_grid
+from .lateral import mcs_moments_on_grid, sigma_mcs_on_grid
 from .range_energy import csda_range_cm
 
 #: Depth step of the lookup tables, cm (0.05 mm).
@@ -43,6 +43,11 @@ class PencilBeamTable:
         Multiple-scattering width, cm.
     csda_range_cm : float
         CSDA range R0, cm of water.
+    mcs_moments : ndarray, shape (3, n)
+        Cumulative moments ``M_n(z) = ∫_0^z z'^n T dz'`` of water's Highland scattering power
+        (:func:`ipao.dose.lateral.mcs_moments_on_grid`), for the engine ``pencil-v2``.
+    idd_cumulative : ndarray, shape (n,)
+        ``∫_0^z IDD dz'`` (trapezoid on the table grid), Gy·cm³ per proton, for depth averages.
     """
 
     energy_mev: float
@@ -52,6 +57,8 @@ class PencilBeamTable:
     idd_gy_cm2: np.ndarray
     sigma_mcs_cm: np.ndarray
     csda_range_cm: float
+    mcs_moments: np.ndarray | None = None
+    idd_cumulative: np.ndarray | None = None
 
     @property
     def depth_cm(self) -> np.ndarray:
@@ -91,7 +98,9 @@ def _build(energy_mev: float, sigma_e_mev: float, sigma_air_cm: float) -> Pencil
     z = TABLE_STEP_CM * np.arange(n)
     idd = bortfeld_idd(z, energy_mev, sigma_e_mev)
     smcs = sigma_mcs_on_grid(z, energy_mev)
-    for a in (idd, smcs):
+    moments = mcs_moments_on_grid(z, energy_mev)
+    cum = np.concatenate([[0.0], np.cumsum(0.5 * TABLE_STEP_CM * (idd[1:] + idd[:-1]))])
+    for a in (idd, smcs, moments, cum):
         a.setflags(write=False)
     return PencilBeamTable(
         energy_mev=energy_mev,
@@ -101,6 +110,8 @@ def _build(energy_mev: float, sigma_e_mev: float, sigma_air_cm: float) -> Pencil
         idd_gy_cm2=idd,
         sigma_mcs_cm=smcs,
         csda_range_cm=r0,
+        mcs_moments=moments,
+        idd_cumulative=cum,
     )
 
 

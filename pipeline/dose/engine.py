@@ -1,0 +1,111 @@
+"""Which pencil-beam engine computes the dose-influence matrices.
+
+``pencil-v1`` is the engine of the published results (docs/method.md §4.2): each point takes the
+WEPL of its own ray, the spot's lateral width is water's Fermi–Eyges sigma at that WEPL, the
+depth dose is sampled at the voxel centre.
+
+``pencil-v2`` (issue 35, against MCsquare in lung) changes three things, each switchable for
+attribution (:class:`EngineOptions`):
+
+* ``geometric_mcs``: Fermi–Eyges in geometric depth with each material's scattering power
+  (:mod:`ipao.dose.fermi_eyges`, :mod:`ipao.dose.scatter`); equals v1 in water;
+* ``voxel_mean``: a matrix entry is the dose averaged over its voxel: the depth dose averaged
+  over the voxel's water-equivalent depth extent (a box of ``h x RSP``; a cube has the
+  variance ``h^2/12`` along any direction), and ``h^2/12`` added to the lateral variance;
+  conserves the integral;
+* ``sub_beams``: each spot split into ``n x n`` Gauss–Hermite sub-pencils of its fluence in air
+  (offsets carrying ``sub_beam_fraction`` of ``sigma_air^2``), each with the WEPL and the
+  lateral-spread correction of its own axis at the point's geometric depth.
+
+The default stays ``pencil-v1`` until the study is re-made (issue 35 item 4).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..core.errors import ConfigError
+
+#: Engine names ``ipao generate --engine`` accepts.
+ENGINES = ("pencil-v1", "pencil-v2")
+#: The engine of the published results, still the default.
+DEFAULT_ENGINE = "pencil-v1"
+
+
+@dataclass(frozen=True)
+class EngineOptions:
+    """What a pencil-beam engine does (see the module docstring)."""
+
+    name: str = DEFAULT_ENGINE
+    geometric_mcs: bool = False
+    voxel_mean: bool = False
+    sub_beams: int = 1
+    sub_beam_fraction: float = 0.25
+
+    def __post_init__(self) -> None:
+        if int(self.sub_beams) != self.sub_beams or not 1 <= self.sub_beams <= 9:
+            raise ConfigError(f"engine: sub_beams must be an integer in 1-9, got {self.sub_beams}")
+        if not 0.0 < self.sub_beam_fraction < 1.0:
+            raise ConfigError("engine: sub_beam_fraction must be in (0, 1), got "
+                              f"{self.sub_beam_fraction}")
+
+    @property
+    def is_v1(self) -> bool:
+        """True when nothing differs from ``pencil-v1``."""
+        return not (self.geometric_mcs or self.voxel_mean or self.sub_beams > 1)
+
+    def provenance(self) -> dict:
+        """Keys for a spot file's provenance."""
+        return {"dose_engine": self.name,
+                "dose_engine_options": (f"geometric_mcs={int(self.geometric_mcs)},"
+                                        f"voxel_mean={int(self.voxel_mean)},"
+                                        f"sub_beams={self.sub_beams},"
+                                        f"sub_beam_fraction={self.sub_beam_fraction:g}")}
+
+    def with_(self, **changes) -> EngineOptions:
+        """A copy with some options changed (named ``<name>+custom`` unless given)."""
+        changes.setdefault("name", f"{self.name}+custom")
+        return dataclasses.replace(self, **changes)
+
+
+_PRESETS = {
+    "pencil-v1": EngineOptions("pencil-v1"),
+    "pencil-v2": EngineOptions("pencil-v2", geometric_mcs=True, voxel_mean=True, sub_beams=3),
+}
+
+
+def engine_options(engine: str | EngineOptions | None = None) -> EngineOptions:
+    """The options of a named engine (None: the default); an EngineOptions passes through.
+
+    Raises
+    ------
+    ConfigError
+        One line naming the allowed engines, for an unknown name.
+    """
+    if isinstance(engine, EngineOptions):
+        return engine
+    name = DEFAULT_ENGINE if engine is None else str(engine)
+    if name not in _PRESETS:
+        raise ConfigError(f"unknown dose engine '{name}' (allowed: {', '.join(ENGINES)})")
+    return _PRESETS[name]
+
+
+def sub_beam_grid(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Offsets (in units of the offsets' standard deviation) and weights of an ``n x n``
+    Gauss–Hermite product grid of a unit 2-D Gaussian (probabilists' Hermite nodes).
+
+    Returns
+    -------
+    dy, dz, weight : ndarray, shape (n*n,)
+        Weights sum to 1; ``sum w dy^2 = sum w dz^2 = 1`` (n >= 2).
+    """
+    if n == 1:
+        return np.zeros(1), np.zeros(1), np.ones(1)
+    x, wt = np.polynomial.hermite_e.hermegauss(int(n))
+    wt = wt / wt.sum()
+    dy, dz = np.meshgrid(x, x, indexing="ij")
+    w2 = np.outer(wt, wt)
+    return dy.ravel(), dz.ravel(), w2.ravel()
