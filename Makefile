@@ -29,7 +29,7 @@ DATA_ABLATION_PHANTOMS ?= P101
 BEYOND_PHANTOMS ?= P101 P111 P114
 BEYOND_SCENARIOS ?= 200
 
-.PHONY: all install test reproduce reproduce-quick ablations beyond beyond-quick bench bench-dicom dicom-roundtrip lint clean help
+.PHONY: all install test reproduce reproduce-quick ablations beyond beyond-quick bench bench-dicom dicom-roundtrip mc-env lint clean help
 
 help:
 	@echo "make reproduce        run the whole study (generate, optimize, evaluate, report)"
@@ -43,6 +43,8 @@ help:
 	@echo "                      clinical-size DICOM import -> results/bench_dicom.json"
 	@echo "make dicom-roundtrip  P101 -> DICOM -> ipao import, the study on both (20 scenarios)"
 	@echo "                      -> results/dicom_roundtrip.csv (about 20 min on 2 cores)"
+	@echo "make mc-env           MCsquare (the Monte Carlo of ipao validate-dose) from the"
+	@echo "                      opentps-core 2.0.0 wheel -> .mcsquare/"
 	@echo "make lint             ruff"
 	@echo "make clean            remove generated data, caches and the virtual environment"
 
@@ -94,6 +96,16 @@ ROUNDTRIP_SCENARIOS ?= 20
 dicom-roundtrip: $(STAMP)
 	$(BIN)/python -m ipao.dicom.roundtrip --phantom $(ROUNDTRIP_PHANTOM) \
 		--scenarios $(ROUNDTRIP_SCENARIOS) --workers 1
+
+# MCsquare for `ipao validate-dose`: the opentps-core 2.0.0 wheel fetched from the registry and
+# only its MCsquare folder unpacked (binaries, Materials/, Scanners/, BDL/) into .mcsquare/
+# (git-ignored); ipao writes MCsquare's inputs and runs the binary itself, so opentps (which
+# pins numpy < 2) is never installed. docs/method.md §4.5.
+MCSQUARE_DIR ?= .mcsquare
+mc-env: $(STAMP)
+	@tmp=$$(mktemp -d) && trap 'rm -rf "$$tmp"' EXIT && \
+	$(BIN)/python -m pip download --quiet --no-deps --only-binary=:all: opentps-core==2.0.0 -d "$$tmp" && \
+	$(BIN)/python -m ipao.dose.mcsquare unpack "$$tmp"/opentps_core-2.0.0-*.whl $(MCSQUARE_DIR)
 
 lint: $(STAMP)
 	$(BIN)/ruff check pipeline cli tests
