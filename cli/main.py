@@ -8,6 +8,7 @@
     ipao report      tables and figures -> results/
     ipao export-dicom  a phantom as a DICOM 4DCT + RT Structure Set
     ipao import      a DICOM 4DCT + RT Structure Set -> <name>.h5 (as generate)
+    ipao validate-dose  the dose engine against Monte Carlo (MCsquare) -> results/mc/
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from ipao.cli import (
     optimize,
     report,
     scenarios,
+    validate_dose,
 )
 
 app = typer.Typer(
@@ -78,6 +80,7 @@ COMMANDS = [
     ("bench", bench.bench),
     ("export-dicom", export_dicom.export_dicom),
     ("import", import_dicom.import_dicom),
+    ("validate-dose", validate_dose.validate_dose),
 ]
 
 for _name, _func in COMMANDS:
