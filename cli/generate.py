@@ -36,9 +36,10 @@ def generate(
              "ablation on Bragg-peak spread in lung; writes <phantom>-t<SD>.h5."),
     engine: str = typer.Option(
         "pencil-v1", "--engine",
-        help="Dose engine: pencil-v1 (default, the published results) or pencil-v2 (geometric "
-             "Fermi-Eyges spread by material, voxel-mean depth dose, 3x3 sub-beams; "
-             "docs/method.md §4.2); a non-default engine writes <phantom>-<engine>.h5."),
+        help="Dose engine: pencil-v1 (default, the published results), pencil-v2 (geometric "
+             "Fermi-Eyges spread by material, voxel-mean dose) or pencil-v2-sub (v2 with 3x3 "
+             "sub-beams, for measurement); docs/method.md §4.2; a non-default engine writes "
+             "<phantom>-<engine>.h5."),
     extend: Path = typer.Option(
         None, "--extend",
         help="Add the --extra-amplitudes phases to this existing spot-data file of the phantom "

@@ -205,7 +205,7 @@ def test_sub_beams_conserve_the_integral_and_match_the_single_beam_in_water(bm):
     pts = grid.centres(np.arange(grid.n_voxels))
     args = (rsp, grid, 180.0, [0.0, 0.0, 0.0], [0.1], [-0.05], [70.0], pts, bm)
     single = field_dose_influence(*args, rel_cutoff=0.0, engine=V2.with_(sub_beams=1)).toarray()
-    split = field_dose_influence(*args, rel_cutoff=0.0, engine=V2).toarray()
+    split = field_dose_influence(*args, rel_cutoff=0.0, engine="pencil-v2-sub").toarray()
     assert split.sum() == pytest.approx(single.sum(), rel=2e-6)
     # stated tolerance: 1 % of the maximum (Gauss–Hermite 3x3 with a quarter of sigma_air^2 in
     # the offsets: 0.65 % in air, less in depth)
@@ -216,9 +216,10 @@ def test_sub_beams_conserve_the_integral_and_match_the_single_beam_in_water(bm):
 def test_engine_names():
     assert engine_options(None).is_v1 and engine_options("pencil-v1").is_v1
     v2 = engine_options("pencil-v2")
-    assert v2.geometric_mcs and v2.voxel_mean and v2.sub_beams == 3
+    assert v2.geometric_mcs and v2.voxel_mean and v2.sub_beams == 1
+    assert engine_options("pencil-v2-sub").sub_beams == 3
     assert v2.provenance()["dose_engine"] == "pencil-v2"
-    with pytest.raises(ConfigError, match="allowed: pencil-v1, pencil-v2"):
+    with pytest.raises(ConfigError, match="allowed: pencil-v1, pencil-v2, pencil-v2-sub"):
         engine_options("pencil-v3")
     with pytest.raises(ValueError, match="needs rsp and grid"):
         field_dose_influence(None, None, 0.0, [0, 0, 0], [0.0], [0.0], [100.0],

@@ -4,8 +4,8 @@
 WEPL of its own ray, the spot's lateral width is water's Fermi–Eyges sigma at that WEPL, the
 depth dose is sampled at the voxel centre.
 
-``pencil-v2`` (issue 35, against MCsquare in lung) changes three things, each switchable for
-attribution (:class:`EngineOptions`):
+``pencil-v2`` (issue 35, against MCsquare in lung) changes the first two of three things, each
+switchable for attribution (:class:`EngineOptions`); ``pencil-v2-sub`` adds the third:
 
 * ``geometric_mcs``: Fermi–Eyges in geometric depth with each material's scattering power
   (:mod:`ipao.dose.fermi_eyges`, :mod:`ipao.dose.scatter`); equals v1 in water;
@@ -30,7 +30,7 @@ import numpy as np
 from ..core.errors import ConfigError
 
 #: Engine names ``ipao generate --engine`` accepts.
-ENGINES = ("pencil-v1", "pencil-v2")
+ENGINES = ("pencil-v1", "pencil-v2", "pencil-v2-sub")
 #: The engine of the published results, still the default.
 DEFAULT_ENGINE = "pencil-v1"
 
@@ -73,7 +73,13 @@ class EngineOptions:
 
 _PRESETS = {
     "pencil-v1": EngineOptions("pencil-v1"),
-    "pencil-v2": EngineOptions("pencil-v2", geometric_mcs=True, voxel_mean=True, sub_beams=3),
+    "pencil-v2": EngineOptions("pencil-v2", geometric_mcs=True, voxel_mean=True),
+    # sub-beams are offered for measurement, not part of v2: with 3 x 3 Gauss-Hermite
+    # sub-pencils nearly as wide as the spot (the widest split a 3 x 3 or 5 x 5 grid represents
+    # within 1 % in air) they are not converged and do not conserve a spot's energy in the
+    # phantom (up to -7.5 %); results/notes/engine-vs-mc.md
+    "pencil-v2-sub": EngineOptions("pencil-v2-sub", geometric_mcs=True, voxel_mean=True,
+                                   sub_beams=3),
 }
 
 
