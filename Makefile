@@ -2,7 +2,8 @@
 #   make reproduce   the whole study (P101, P111, P114; 500 scenarios)  -> results/
 #   make ablations   IPAO with the oracle and adaptive-period predictors on the same 500
 #                    scenarios, then the other IPAO ablations  -> results/ablations/
-#   make test        the test suite
+#   make test        the fast test suite (about 5 min with the install): before every commit
+#   make test-all    every test, the slow ones included (CI runs this)
 # Each creates .venv and installs ipao on first use.
 
 PYTHON ?= python3
@@ -29,12 +30,13 @@ DATA_ABLATION_PHANTOMS ?= P101
 BEYOND_PHANTOMS ?= P101 P111 P114
 BEYOND_SCENARIOS ?= 200
 
-.PHONY: all install test reproduce reproduce-quick ablations beyond beyond-quick bench bench-dicom dicom-roundtrip mc-env lint clean help
+.PHONY: all install test test-all reproduce reproduce-quick ablations beyond beyond-quick bench bench-dicom dicom-roundtrip mc-env lint clean help
 
 help:
 	@echo "make reproduce        run the whole study (generate, optimize, evaluate, report)"
 	@echo "make reproduce-quick  the same on the tiny phantom with few scenarios (minutes)"
-	@echo "make test             run the test suite"
+	@echo "make test             the fast tests (tiny and synthetic data; about 5 min): before each commit"
+	@echo "make test-all         every test, the study-scale ones too (about 20 min; what CI runs)"
 	@echo "make ablations        the IPAO ablation study (data/ablations.toml; the predictor"
 	@echo "                      ablations on all 500 scenarios) -> results/ablations/"
 	@echo "make beyond           the study under irregular breathing and delivery-time uncertainty"
@@ -56,8 +58,16 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# TEST_WORKERS pytest-xdist workers (1: in this process, for a debugger); --dist loadfile
+# keeps a file's tests on one worker, so a module's shared fixtures are built once
+TEST_WORKERS ?= 2
+PYTEST := $(BIN)/python -m pytest -q $(if $(filter 1,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(PYTEST) -m "not slow"
+
+test-all: $(STAMP)
+	$(PYTEST)
 
 reproduce: $(STAMP)
 	$(BIN)/python -m ipao.reproduce --phantoms $(PHANTOMS) --workers $(WORKERS) \

@@ -130,6 +130,7 @@ def test_export_refuses_a_non_empty_directory(tiny_phantom, tmp_path):
 
 # ---- round trip ------------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_roundtrip_roi_volumes_within_2_percent(imported, tiny_phantom):
     _, report = imported
     _, ph = tiny_phantom
@@ -142,6 +143,7 @@ def test_roundtrip_roi_volumes_within_2_percent(imported, tiny_phantom):
         assert abs(got / want - 1) <= 0.02, (roi, got, want)
 
 
+@pytest.mark.slow
 def test_roundtrip_registration_matches_the_known_deformation(imported, tiny_phantom):
     _, report = imported
     _, ph = tiny_phantom
@@ -166,6 +168,7 @@ def test_roundtrip_registration_matches_the_known_deformation(imported, tiny_pha
         assert q.jacobian_min > 0
 
 
+@pytest.mark.slow
 def test_roundtrip_spot_file_is_valid_with_provenance_and_no_names(imported, exported):
     from ipao.core.store import read_spot_data
     path, report = imported

@@ -81,10 +81,13 @@ def test_roi_relations(tiny):
     np.testing.assert_array_equal(itv, union)
 
 
-def test_deformation_invertible_and_static_outside_lung():
+# tiny checks the deformation's invariants in make test; P111 (the largest motion of the three
+# patients, a 40 s build) in make test-all
+@pytest.mark.parametrize("name", ["tiny", pytest.param("P111", marks=pytest.mark.slow)])
+def test_deformation_invertible_and_static_outside_lung(name):
     # geometry changed intentionally (issue 14): the heart now moves by a fraction of the
     # diaphragm, so the old "heart static" assertion became "heart moves a little"
-    ph = built("P111")[1]   # the largest motion of the three patients (shared, builds.py)
+    ph = built(name)[1]   # shared with test_plan_geometry.py (builds.py)
     g = ph.grid
     x = g.centres()
     masks = ph.roi_masks(0)

@@ -22,7 +22,8 @@ def _free_the_phantoms():
     forget()
 
 
-PATIENTS = ["P101", "P111", pytest.param("P114", marks=pytest.mark.slow)]
+# a study phantom's build with its plan geometry takes 20-90 s: make test-all (slow)
+PATIENTS = [pytest.param(n, marks=pytest.mark.slow) for n in ("P101", "P111", "P114")]
 
 
 @pytest.mark.parametrize("name", PATIENTS)
@@ -37,7 +38,7 @@ def test_matching_numbers(name):
     assert len(plan.gantry_deg) == 3
 
 
-@pytest.mark.parametrize("name", ["tiny", "P101"])
+@pytest.mark.parametrize("name", ["tiny", pytest.param("P101", marks=pytest.mark.slow)])
 def test_spot_table(name):
     cfg, ph, plan = built(name)
     n = plan.n_spots

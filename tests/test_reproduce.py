@@ -10,7 +10,8 @@ import pytest
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):
     """One `make reproduce-quick` (two workers), shared by the tests below: (results, the
-    command, its completed process)."""
+    command, its completed process). About 50 s, so its users are ``slow`` (make test-all); the
+    stages' pieces have fast tests of their own (test_evaluate, test_optimize, test_report)."""
     root = tmp_path_factory.mktemp("quick")
     data, res = root / "data", root / "results"
     data.mkdir()
@@ -20,6 +21,7 @@ def quick_run(tmp_path_factory):
     return res, cmd, subprocess.run(cmd, capture_output=True, text=True, timeout=900)
 
 
+@pytest.mark.slow
 def test_reproduce_quick(quick_run):
     res, cmd, r = quick_run
     assert r.returncode == 0, r.stderr[-2000:]
@@ -53,6 +55,7 @@ def test_reproduce_quick(quick_run):
     assert json.loads((res / "run_info.json").read_text())["stages"][0]["status"] == "ran"
 
 
+@pytest.mark.slow
 def test_reproduce_killed_mid_stage_resumes_to_the_same_files(tmp_path, quick_run):
     """SIGKILL during the evaluate stage, then the same command: the same tables as the
     uninterrupted run of ``quick_run`` (stage-level resume; evaluate resumes its checkpointed
@@ -139,6 +142,7 @@ def test_set_toml_value_changes_one_value_and_keeps_the_rest():
         set_toml_value(text, "filtering", "checkpoints", "[10]")
 
 
+@pytest.mark.slow
 def test_data_ablations_run_ipro_and_ipao_on_their_own_spot_data(quick_run):
     """--data-ablations: the configuration variant shares the spot file (hard link) with a
     changed setting and its own plans; the motion variant is a regenerated phantom; both give
@@ -342,6 +346,7 @@ def test_make_reproduce_runs_no_predictor_ablation_and_make_ablations_both():
     assert '--predictor-ablations "oracle"' in dry("reproduce", "PREDICTOR_ABLATIONS=oracle")
 
 
+@pytest.mark.slow
 def test_a_named_ipao_method_is_its_variant_and_runs_alone(quick_run, tmp_path):
     """``-m ipao-NAME`` runs IPAO as the ablation variant NAME: the same rows, on the same
     scenarios, as that variant's run inside make reproduce-quick; mixed with other methods it
