@@ -31,7 +31,7 @@ def validate_dose(
     plan: str = typer.Option("4dro", "--plan", help="Stored plan computed per field and in sum."),
     no_plan: bool = typer.Option(False, "--no-plan", help="Spots only."),
     plan_primaries: str = typer.Option("1.2e7", "--plan-primaries", help="MC primaries (protons) per plan field."),
-    plan_in_water: bool = typer.Option(True, "--plan-in-water/--no-plan-in-water", help="Also compute the plan in the water box."),
+    plan_in_water: bool = typer.Option(False, "--plan-in-water/--no-plan-in-water", help="Also compute the plan in the water box (one more MC run per field, as long as the phantom's: 5-8 min at 1.2e7 primaries on 2 cores)."),
     threads: int = typer.Option(2, "--threads", help="MCsquare threads."),
     seed: int = typer.Option(1, "--seed", help="Seed of the spot sample and of every MCsquare run (RNG_Seed derived per run)."),
     out: Path = typer.Option(Path("results/mc"), "--out", "-o", help="Directory of the tables, figure and MC statistics."),
@@ -46,7 +46,7 @@ def validate_dose(
     and a stored plan per field and in sum, at the reference phase.
 
     Writes <out>/<name>_spots.csv, _plan.csv, _plan_depth.csv, _mc.json (MC statistics),
-    _summary.md and _mc.png (docs/method.md §4.5, docs/results-format.md). MC doses are cached,
+    _summary.md and _mc.png (docs/method.md §4.3, docs/results-format.md). MC doses are cached,
     so re-running after a change of ipao's engine runs no Monte Carlo.
     """
     from ipao.validate_dose import ValidateSettings

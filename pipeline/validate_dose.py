@@ -1,6 +1,6 @@
 """``ipao validate-dose``: ipao's dose engine measured against Monte Carlo (MCsquare).
 
-The reference measurement of issue 35 (docs/method.md §4.5) as a command, on any spot file
+The reference measurement of issue 35 (docs/method.md §4.3) as a command, on any spot file
 that stores its density: at the reference phase,
 
 1. a sample of spots per field by where the central axis stops
@@ -13,7 +13,7 @@ that stores its density: at the reference phase,
    2 %/2 mm (MC the reference), the CTV integral dose;
 2. a stored plan (default 4DRO) per field and in sum: CTV D98 / D50 / D2 / mean
    (:mod:`ipao.evaluate.metrics`), the MC/ipao dose ratio by depth inside the CTV surface,
-   gamma; the plan in the water box too (its high-dose ratio and gamma).
+   gamma; with ``plan_in_water`` the plan in the water box too (its high-dose ratio, gamma).
 
 MC doses are cached by a hash of their inputs (:class:`ipao.dose.mcsquare.McsquareEngine`):
 re-running with a changed analytical engine runs no Monte Carlo. Every random number comes
@@ -53,7 +53,7 @@ class ValidateSettings:
     primaries: int = DEFAULT_PRIMARIES
     plan: str | None = "4dro"
     plan_primaries: int = DEFAULT_PLAN_PRIMARIES
-    plan_in_water: bool = True
+    plan_in_water: bool = False
     threads: int = 2
     seed: int = 1
     out_dir: Path = Path("results/mc")
@@ -362,7 +362,7 @@ def _summary_lines(name, spot_rows, plan_rows, depth_rows, runs, spot_check, pla
 
 def _summary_markdown(name, spot_rows, plan_rows, depth_rows, stats, header) -> str:
     out = [f"# {name}: ipao's pencil beam against MCsquare", "", f"`{header}`", "",
-           "Written by `ipao validate-dose` (docs/method.md §4.5); columns in "
+           "Written by `ipao validate-dose` (docs/method.md §4.3); columns in "
            "docs/results-format.md. ipao minus or over MC.", "",
            "| figure | water | phantom |", "|---|---|---|"]
     w, p = _medium(spot_rows, "water"), _medium(spot_rows, "phantom")

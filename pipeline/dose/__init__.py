@@ -11,7 +11,8 @@ Modules: :mod:`.beam_model` (machine data), :mod:`.range_energy` (PSTAR range–
 :mod:`.bragg` (Bortfeld depth dose), :mod:`.lateral` (multiple Coulomb scattering),
 :mod:`.tables` (per-energy lookup tables), :mod:`.rsp` (density -> stopping power),
 :mod:`.raytrace` (water-equivalent path length), :mod:`.influence` (dose-influence matrices),
-:mod:`.water` (beam characteristics in water).
+:mod:`.water` (beam characteristics in water). The Monte Carlo reference the engine is
+measured against, MCsquare driven directly: :mod:`.mcsquare`, :mod:`.mcsquare_io`.
 """
 
 from .beam_model import BeamModel, default_beam_model_path, load_default_beam_model

@@ -2,7 +2,7 @@
 
 ipao writes every MCsquare input itself (:mod:`.mcsquare_io`) and runs the binary in a scratch
 directory; nothing of OpenTPS is imported (its python package pins numpy < 2 and writes a
-workspace under the home directory). docs/method.md §4.5 says why, and how the inputs are
+workspace under the home directory). docs/method.md §4.3 says why, and how the inputs are
 matched to ipao's engine.
 
 Where MCsquare is: ``$IPAO_MCSQUARE``, else ``./.mcsquare`` (what ``make mc-env`` unpacks from

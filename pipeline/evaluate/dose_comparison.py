@@ -1,6 +1,6 @@
 """Two dose distributions of one spot or plan compared: depth dose, range, width, gamma.
 
-The numerics of ``ipao validate-dose`` (docs/method.md §4.5), plain functions on arrays on
+The numerics of ``ipao validate-dose`` (docs/method.md §4.3), plain functions on arrays on
 ipao's grid (``dose[i, j, k]`` at voxel centre ``origin + h (i, j, k)``), cm and Gy:
 
 * :class:`BeamFrame`: every voxel's depth along a parallel beam, measured from the grid's
@@ -100,11 +100,14 @@ def integrated_depth_dose(dose: np.ndarray, frame: BeamFrame) -> np.ndarray:
 
 
 def sample_trilinear(volume: np.ndarray, grid: Grid, points_cm: np.ndarray) -> np.ndarray:
-    """``volume`` at points (trilinear between voxel centres; 0 outside the grid)."""
+    """``volume`` at points (trilinear between voxel centres, the outer half voxel taking the
+    nearest centre's value; 0 beyond the grid)."""
     from scipy.ndimage import map_coordinates
 
-    idx = grid.to_index_coords(np.asarray(points_cm, float).reshape(-1, 3)).T
-    return map_coordinates(np.asarray(volume, float), idx, order=1, mode="constant", cval=0.0)
+    idx = grid.to_index_coords(np.asarray(points_cm, float).reshape(-1, 3))
+    out = map_coordinates(np.asarray(volume, float), idx.T, order=1, mode="nearest")
+    beyond = np.any((idx < -0.5) | (idx > np.asarray(grid.shape) - 0.5), axis=1)
+    return np.where(beyond, 0.0, out)
 
 
 def central_axis_dose(dose: np.ndarray, frame: BeamFrame) -> np.ndarray:

@@ -1,6 +1,6 @@
 """ipao's analytical engine against a Monte Carlo engine, spot by spot and for a plan.
 
-The two halves of ``ipao validate-dose`` (:mod:`ipao.validate_dose`, docs/method.md §4.5):
+The two halves of ``ipao validate-dose`` (:mod:`ipao.validate_dose`, docs/method.md §4.3):
 :func:`compare_spots` and :func:`compare_plan` compute ipao's dose with the engine's per-field
 influence function on the full grid (whatever :func:`ipao.dose.field_dose_influence` computes
 now, not the stored matrices, which are only checked against it) and the Monte Carlo dose of

@@ -1,6 +1,6 @@
 """Where each spot's central axis stops, and a stated sample of spots by that place.
 
-For ``ipao validate-dose`` (docs/method.md §4.5). A spot's central axis is sampled every half
+For ``ipao validate-dose`` (docs/method.md §4.3). A spot's central axis is sampled every half
 voxel from the grid's upstream corner plane; its water-equivalent depth is the dose engine's own
 ray tracing (:func:`ipao.dose.wepl_at_points`) through the RSP of the compared phase, and the
 axis *stops* where that depth reaches the spot's CSDA range in water (PSTAR). The place it

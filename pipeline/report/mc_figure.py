@@ -1,5 +1,5 @@
 """The figure of ``ipao validate-dose``: ipao's spots over MCsquare's, and the plan's
-MC/ipao dose ratio by depth inside the CTV (docs/method.md §4.5).
+MC/ipao dose ratio by depth inside the CTV (docs/method.md §4.3).
 
 Top row: laterally integrated depth dose of one example spot per class (and one in water),
 ipao as a line, MC as points, both over MC's peak; bottom row: the lateral profile at MC's
