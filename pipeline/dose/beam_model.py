@@ -11,10 +11,17 @@ for the documented default machine)::
     protons_per_mu = [...]   # protons per monitor unit, in (1e5, 1e12)
 
 Values at energies between the tabulated ones are interpolated linearly in energy.
+
+A range shifter (:class:`ipao.dose.range_shifter.RangeShifter`) is part of the beam a field
+sends, not of the machine file: :meth:`BeamModel.with_range_shifter` gives the same machine
+with the slab in the beam, whose look-ups (:meth:`BeamModel.patient_beam`, spot size in air,
+protons per MU) describe the beam as it reaches the patient; the pencil-beam tables, and so
+both dose engines, read it from there.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -60,6 +67,8 @@ class BeamModel:
         Machine name.
     source : str
         File the model was read from (or ``"<memory>"``).
+    range_shifter : RangeShifter or None
+        The slab in the beam (:meth:`with_range_shifter`), None for the open beam.
     """
 
     energy_mev: np.ndarray
@@ -69,6 +78,7 @@ class BeamModel:
     name: str = "unnamed"
     source: str = "<memory>"
     description: str = field(default="", repr=False)
+    range_shifter: object = None   # ipao.dose.range_shifter.RangeShifter or None
 
     def __post_init__(self) -> None:
         arrays = {}
@@ -152,17 +162,51 @@ class BeamModel:
         out = np.interp(e, self.energy_mev, table)
         return float(out) if out.ndim == 0 else out
 
+    def with_range_shifter(self, shifter) -> BeamModel:
+        """This machine with ``shifter`` (a :class:`~ipao.dose.range_shifter.RangeShifter`, or
+        None for the open beam) in the beam."""
+        return dataclasses.replace(self, range_shifter=shifter)
+
+    def _per_energy(self, energy_mev, fn):
+        e = self.check_energy(energy_mev)
+        out = np.array([fn(float(v)) for v in e.ravel()]).reshape(e.shape)
+        return float(out) if out.ndim == 0 else out
+
     def sigma_air_at(self, energy_mev):
-        """Spot sigma in air at isocentre, cm, at ``energy_mev`` (scalar or array, MeV)."""
-        return self._interp(energy_mev, self.sigma_air_cm)
+        """Spot sigma in air at isocentre, cm, at nominal ``energy_mev`` (scalar or array,
+        MeV); with a range shifter widened in quadrature by its scattering
+        (:meth:`~ipao.dose.range_shifter.RangeShifter.sigma_at_isocentre_cm`)."""
+        base = self._interp(energy_mev, self.sigma_air_cm)
+        rs = self.range_shifter
+        if rs is None:
+            return base
+        return np.hypot(base, self._per_energy(energy_mev, rs.sigma_at_isocentre_cm))
 
     def sigma_e_at(self, energy_mev):
-        """Absolute energy spread (one standard deviation), MeV, at ``energy_mev``."""
+        """Absolute energy spread (one standard deviation) of the machine, MeV, at nominal
+        ``energy_mev`` (before any range shifter; :meth:`patient_beam` gives the one after)."""
         return self._interp(energy_mev, self.sigma_e_mev)
 
     def protons_per_mu_at(self, energy_mev):
-        """Protons per monitor unit at ``energy_mev``."""
-        return self._interp(energy_mev, self.protons_per_mu)
+        """Protons per monitor unit at nominal ``energy_mev`` that reach the patient (with a
+        range shifter, less those lost to nuclear interactions in it)."""
+        base = self._interp(energy_mev, self.protons_per_mu)
+        rs = self.range_shifter
+        if rs is None:
+            return base
+        return base * self._per_energy(energy_mev, rs.fluence_factor)
+
+    def patient_beam(self, energy_mev: float) -> tuple[float, float, float]:
+        """The beam of nominal ``energy_mev`` as it enters the patient: kinetic energy (MeV),
+        energy spread (MeV, one sd) and spot sigma in air at the isocentre (cm). Without a
+        range shifter the machine's values."""
+        e = float(self.check_energy(energy_mev))
+        sigma_e = float(self.sigma_e_at(e))
+        rs = self.range_shifter
+        if rs is None:
+            return e, sigma_e, float(self.sigma_air_at(e))
+        return (rs.residual_energy_mev(e), rs.residual_energy_spread_mev(e, sigma_e),
+                float(self.sigma_air_at(e)))
 
 
 def _validated_array(value, key: str, source: str) -> np.ndarray:

@@ -213,7 +213,8 @@ def phase_matrix(phantom: Phantom, plan: PlanGeometry, s: int, voxel_index: np.n
         sl = plan.field_slice(f)
         blocks.append(field_dose_influence(
             rsp, grid, float(angle), plan.isocentre_cm, plan.y_cm[sl], plan.z_cm[sl],
-            plan.energy_mev[sl], pts, beam_model, rel_cutoff=rel_cutoff, engine=engine))
+            plan.energy_mev[sl], pts, plan.field_beam_model(f, beam_model),
+            rel_cutoff=rel_cutoff, engine=engine))
     mat = sp.hstack(blocks, format="csc") if len(blocks) > 1 else sp.csc_array(blocks[0])
     mat = sp.csc_array(mat, dtype=np.float32)
     mat.sort_indices()

@@ -116,16 +116,16 @@ def _build(energy_mev: float, sigma_e_mev: float, sigma_air_cm: float) -> Pencil
 
 
 def pencil_beam_table(energy_mev: float, beam_model: BeamModel) -> PencilBeamTable:
-    """The (cached) water tables of a pencil beam of ``energy_mev`` (MeV) from ``beam_model``.
+    """The (cached) water tables of a pencil beam of nominal ``energy_mev`` (MeV) from
+    ``beam_model`` (with its range shifter, if any: the table of the beam after the slab,
+    whose ``energy_mev`` is then the residual energy).
 
     Raises
     ------
     ConfigError
         If the energy lies outside the beam model's table.
     """
-    e = float(beam_model.check_energy(energy_mev))
-    return _build(
-        round(e, 9),
-        round(float(beam_model.sigma_e_at(e)), 12),
-        round(float(beam_model.sigma_air_at(e)), 12),
-    )
+    # the beam entering the patient: with a range shifter its residual energy, energy spread
+    # and widened spot (ipao.dose.range_shifter), so both engines see the slab alike
+    e, sigma_e, sigma_air = beam_model.patient_beam(energy_mev)
+    return _build(round(e, 9), round(sigma_e, 12), round(sigma_air, 12))
