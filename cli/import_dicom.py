@@ -14,7 +14,8 @@ def import_dicom(
     dicom: Path = typer.Argument(..., help="Folder with the 10 phase CT series and one RT Structure Set."),
     patient: Path = typer.Option(
         ..., "--patient", "-p",
-        help="Patient TOML: name, [patient] mean_period_s and sd_period_s, [plan] (a phantom TOML serves)."),
+        help="Patient TOML: name, [patient] mean_period_s and sd_period_s, [plan] "
+             "(data/patients/example.toml; a phantom TOML serves, its phantom-only keys left out)."),
     config: Path = typer.Option(
         None, "--config", "-c",
         help="Import TOML: [roi_names] synonyms, [phases], [grid], [registration] "
@@ -41,6 +42,7 @@ def import_dicom(
         from ipao.dose import BeamModel
         bm = BeamModel.from_toml(beam_model)
     progress = None if quiet else (lambda line: typer.echo(line))
+    # what was left out or chosen for the user is said even with --quiet
     _, report = run(dicom, patient, out, import_toml=config, calibration=calibration,
-                    beam_model=bm, progress=progress)
-    typer.echo(report.format_report())
+                    beam_model=bm, progress=progress, warn=lambda line: typer.echo(f"note: {line}"))
+    typer.echo(report.format_report(registration=quiet))  # else the log has printed it

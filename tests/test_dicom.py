@@ -226,9 +226,10 @@ def _rename_heart(ds):
             r.ROIName = "Cardiac"
 
 
-def _empty(c):
-    c.ContourData = []
-    c.NumberOfContourPoints = 0
+def _bowtie(c):  # a self-crossing outline with area: refused (its fill would be a guess)
+    z = float(c.ContourData[2])
+    c.ContourData = [0.0, 0.0, z, 20.0, 20.0, z, 20.0, 0.0, z, 0.0, 20.0, z]
+    c.NumberOfContourPoints = 4
 
 
 BAD = {
@@ -245,7 +246,7 @@ BAD = {
                            "another scan"),
     "open contour": (lambda r: _set_contour(r, "CTV", lambda c: setattr(
         c, "ContourGeometricType", "OPEN_PLANAR")), "OPEN_PLANAR contour"),
-    "empty contour": (lambda r: _set_contour(r, "Heart", _empty), "empty contour"),
+    "self-crossing contour": (lambda r: _set_contour(r, "Heart", _bowtie), "crosses itself"),
     "missing ROI": (lambda r: _edit_files([r / "RS_reference.dcm"], _rename_heart),
                     "no ROI for heart"),
 }

@@ -13,11 +13,19 @@ every phase (from the deformable registration, :mod:`ipao.dicom.registration`).
   centres of every axial slice by the even-odd rule; a slice takes the contours of the CT
   slice nearest to it. Clinic ROI names are mapped to ipao's by the ``[roi_names]`` synonyms
   (compared without case, spaces, ``_`` and ``-``). Needed: CTV, heart, esophagus, and the lung
-  that holds the tumour (``right lung`` or ``left lung``, the one the CTV overlaps most);
+  that holds the tumour (``right lung`` or ``left lung``; :func:`tumour_lung`: the lung with
+  the most voxels within :data:`LUNG_TOUCH_VOXELS` voxels of the CTV, so a lung drawn with the
+  CTV cut out, the CTV in a hole of it or against its edge, serves as well as one that
+  contains it);
   optional: ``body`` (else CT > ``body_threshold_hu``, its largest connected part, holes
   filled) and ``ITV`` (else the union over the phases of the CTV mapped by the registration).
   Derived as for the phantoms: ``CTV+1cm`` (1 cm expansion of the CTV, in the body) and
   ``healthy lung`` (the tumour's lung minus the CTV).
+
+Two steps, so that everything that needs no registration is checked before it starts (a
+registration of a clinical 4DCT takes minutes): :func:`prepare_imported_patient` (ROIs, body,
+tumour lung, densities) and :func:`register_imported_patient` (the pull maps, the ITV when the
+structure set has none).
 """
 
 from __future__ import annotations
@@ -34,11 +42,14 @@ from ..model.geometry import Grid
 from ..model.phantom import expand_mask
 from .contours import fill_contours
 from .hu_calibration import HuCalibration
-from .read import FourDct, RoiContours, check_roi
+from .read import FourDct, RoiContours, check_roi, drop_degenerate_contours
 from .registration import RegistrationConfig, RegistrationQuality, register_phases, sample_field
 
 #: ROIs mapped from the structure set; the first four must be there (one lung at least).
 MAPPED_ROIS = ("CTV", "heart", "esophagus", "right lung", "left lung", "body", "ITV")
+#: A lung 'touches' the CTV when it has voxels within this many voxels of it (26-connected
+#: dilation): contours drawn around a CTV cut out of the lung leave up to a voxel or two between.
+LUNG_TOUCH_VOXELS = 2
 
 
 @dataclass(frozen=True)
@@ -145,6 +156,7 @@ class ImportedPatient:
     itv_source: str
     calibration: dict = field(default_factory=dict)
     provenance: dict = field(default_factory=dict)
+    hu: list[np.ndarray] | None = field(default=None, repr=False)  # until registered
 
     def density(self, s: int) -> np.ndarray:
         return self.densities[s]
@@ -194,16 +206,50 @@ def _target_grid(ct: FourDct, voxel_size_cm: float) -> tuple[Grid, bool]:
                 origin_cm=tuple(float(v) for v in ct.origin_cm)), True
 
 
-def build_imported_patient(name: str, ct: FourDct, calibration: HuCalibration,
-                           synonyms: dict[str, list[str]], grid_cfg: GridConfig,
-                           reg_cfg: RegistrationConfig, progress=None) -> ImportedPatient:
-    """ROIs, densities and registration of an imported 4DCT (see the module docstring)."""
+def tumour_lung(masks: dict[str, np.ndarray], ctv: np.ndarray, names: dict[str, str],
+                voxel_size_cm: float, where: str) -> str:
+    """The lung that holds the tumour: of ``right lung`` and ``left lung`` in ``masks``, the one
+    with the most voxels inside the CTV grown by :data:`LUNG_TOUCH_VOXELS` voxels (the CTV
+    inside the lung, in a hole of it or bordering it). One-line error when no lung comes that
+    close, with each lung's distance to the CTV (mm) and overlap. ``names``: ipao ROI -> the
+    structure set's name, for the message."""
+    near = ndimage.binary_dilation(ctv, structure=np.ones((3, 3, 3), bool),
+                                   iterations=LUNG_TOUCH_VOXELS)
+    lungs = [lung for lung in ("right lung", "left lung") if lung in masks]
+    count = {lung: int((masks[lung] & near).sum()) for lung in lungs}
+    best = max(lungs, key=lambda lung: count[lung])
+    if count[best] > 0:
+        return best
+    found = []
+    for lung in lungs:
+        gap = ndimage.distance_transform_edt(~masks[lung], sampling=10.0 * voxel_size_cm)
+        found.append(f"'{names[lung]}' {float(gap[ctv].min()):.0f} mm away")
+    raise IpaoError(f"{where}: no lung touches the CTV '{names['CTV']}' (found: "
+                    f"{', '.join(found)}; within {LUNG_TOUCH_VOXELS} voxels needed); the tumour's "
+                    "lung must contain, enclose or border the CTV: map it in [roi_names]")
+
+
+def prepare_imported_patient(name: str, ct: FourDct, calibration: HuCalibration,
+                             synonyms: dict[str, list[str]], grid_cfg: GridConfig,
+                             warn=None) -> ImportedPatient:
+    """Everything of an imported 4DCT that needs no registration (module docstring): the grid,
+    the ROI masks (degenerate contours dropped, one ``warn`` line per ROI), the body, the
+    tumour's lung, the densities and RSPs. The pull maps are left empty (zeros) for
+    :func:`register_imported_patient`."""
+    say = warn or (lambda _line: None)
     where = str(ct.structure_set.path)
     grid, resampled = _target_grid(ct, grid_cfg.voxel_size_cm)
     ref = grid_cfg.reference_phase
     hu = [s.hu if not resampled else _resample(s.hu, ct.origin_cm, ct.spacing_cm, grid)
           for s in ct.series]
     rois = map_rois(ct.structure_set.rois, synonyms, where)
+    for roi, c in list(rois.items()):
+        rois[roi], dropped = drop_degenerate_contours(c)
+        if dropped:
+            # slivers of 1-2 points (or collinear) enclose no voxel: nothing is lost
+            say(f"ROI '{c.name}': left out {dropped} degenerate contour"
+                f"{'s' if dropped > 1 else ''} (fewer than 3 points or no area) of "
+                f"{len(c.contours)}")
     slice_z = ct.origin_cm[2] + ct.spacing_cm[2] * np.arange(ct.shape[2])
     masks = {roi: rasterize_roi(c, grid, slice_z, where) for roi, c in rois.items()}
     body = masks.get("body")
@@ -213,22 +259,36 @@ def build_imported_patient(name: str, ct: FourDct, calibration: HuCalibration,
     ctv = masks["CTV"] & body
     if not ctv.any():
         raise IpaoError(f"{where}: ROI '{rois['CTV'].name}' lies outside the body")
-    overlap = {lung: int((masks[lung] & ctv).sum()) for lung in ("right lung", "left lung")
-               if lung in masks}
-    tumour_lung = max(overlap, key=overlap.get)
-    if overlap[tumour_lung] == 0:
-        raise IpaoError(f"{where}: the CTV overlaps none of the lungs given "
-                        f"({', '.join(rois[lung].name for lung in overlap)}); a lung tumour's "
-                        "lung is needed for 'healthy lung'")
+    lung = tumour_lung(masks, ctv, {k: c.name for k, c in rois.items()}, grid.voxel_size_cm,
+                       where)
     masks["CTV"] = ctv
     masks["CTV+1cm"] = expand_mask(ctv, 1.0, grid.voxel_size_cm) & body
-    masks["healthy lung"] = masks[tumour_lung] & ~ctv
-
-    forward, backward, quality = register_phases(hu, (grid.voxel_size_cm,) * 3, grid.origin_cm,
-                                                 ref, body, reg_cfg, progress=progress)
-    itv_source = "structure set"
+    masks["healthy lung"] = masks[lung] & ~ctv
+    itv_source = "structure set" if "ITV" in masks else "registration"
     if "ITV" not in masks:
-        itv_source = "registration"
+        masks["ITV"] = ctv.copy()  # the CTV until the registration maps it over the phases
+    densities = [calibration.density(v).astype(np.float32) for v in hu]
+    rsps = [calibration.rsp(v).astype(np.float32) for v in hu]
+    zero = np.zeros((*grid.shape, 3))
+    patient = ImportedPatient(name=name, grid=grid, reference_phase=ref, densities=densities,
+                              rsps=rsps, masks=masks, forward_cm=[zero] * len(hu), quality=[],
+                              tumour_lung=lung, itv_source=itv_source,
+                              calibration={"hu_calibration": calibration.name,
+                                           "resampled": int(resampled)})
+    patient.hu = hu
+    return patient
+
+
+def register_imported_patient(patient: ImportedPatient, reg_cfg: RegistrationConfig,
+                              progress=None) -> ImportedPatient:
+    """Register the reference phase to every phase (the pull maps, their quality) and, when
+    the structure set had no ITV, map the CTV over the phases into one (in place)."""
+    grid, ref, hu = patient.grid, patient.reference_phase, patient.hu
+    ctv = patient.masks["CTV"]
+    forward, backward, quality = register_phases(hu, (grid.voxel_size_cm,) * 3, grid.origin_cm,
+                                                 ref, patient.masks["body"], reg_cfg,
+                                                 progress=progress, rois=patient.masks)
+    if patient.itv_source == "registration":
         itv = ctv.copy()
         idx = np.stack(np.meshgrid(*[np.arange(n, dtype=float) for n in grid.shape],
                                    indexing="ij"), axis=-1).reshape(-1, 3)
@@ -240,14 +300,21 @@ def build_imported_patient(name: str, ct: FourDct, calibration: HuCalibration,
             src = idx + v.reshape(-1, 3) / grid.voxel_size_cm
             itv |= ndimage.map_coordinates(ctv.astype(np.float32), src.T, order=1,
                                            mode="constant").reshape(grid.shape) >= 0.5
-        masks["ITV"] = itv
-    densities = [calibration.density(v).astype(np.float32) for v in hu]
-    rsps = [calibration.rsp(v).astype(np.float32) for v in hu]
-    return ImportedPatient(name=name, grid=grid, reference_phase=ref, densities=densities,
-                           rsps=rsps, masks=masks, forward_cm=forward, quality=quality,
-                           tumour_lung=tumour_lung, itv_source=itv_source,
-                           calibration={"hu_calibration": calibration.name,
-                                        "resampled": int(resampled)})
+        patient.masks["ITV"] = itv
+    patient.forward_cm = forward
+    patient.quality = quality
+    patient.hu = None  # the CT numbers are not needed past the registration
+    return patient
+
+
+def build_imported_patient(name: str, ct: FourDct, calibration: HuCalibration,
+                           synonyms: dict[str, list[str]], grid_cfg: GridConfig,
+                           reg_cfg: RegistrationConfig, progress=None, warn=None
+                           ) -> ImportedPatient:
+    """ROIs, densities and registration of an imported 4DCT (both steps of the module
+    docstring)."""
+    patient = prepare_imported_patient(name, ct, calibration, synonyms, grid_cfg, warn=warn)
+    return register_imported_patient(patient, reg_cfg, progress=progress)
 
 
 def _invert(u_cm: np.ndarray, grid: Grid, iterations: int = 20) -> np.ndarray:

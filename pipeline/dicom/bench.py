@@ -120,9 +120,10 @@ def _import_child(dicom_dir: str, patient_toml: str, out_dir: str, import_toml: 
     total = time.perf_counter() - t0
     reg = [q.seconds for q in report.quality if q.phase != report.patient.reference_phase]
     sec = dict(report.seconds)
-    roi_reg = sec.pop("rois + registration")
-    return {"total_s": total, "read_s": sec["read"], "registration_s": float(sum(reg)),
-            "registration_per_phase_s": reg, "rois_resample_s": roi_reg - float(sum(reg)),
+    # "read + checks" holds the ROIs and the resampling too (they run before the registration)
+    return {"total_s": total, "read_s": sec["read + checks"], "registration_s": float(sum(reg)),
+            "registration_per_phase_s": reg,
+            "rois_resample_s": sec["registration"] - float(sum(reg)),
             "plan_dose_s": sec["plan + dose"], "peak_memory_mb": _vm_hwm_mb(),
             "grid_shape": list(report.grid_shape), "voxel_size_cm": report.voxel_size_cm,
             "n_rows": report.n_rows, "n_spots": report.n_spots, "file_mb": report.file_bytes / 1e6,

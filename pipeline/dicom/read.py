@@ -8,15 +8,22 @@ builds one HU volume per phase on ipao's axes. It refuses, with one line naming 
 file, anything it cannot read unambiguously:
 
 * a modality other than CT and RTSTRUCT; none or several structure sets;
-* a missing or duplicate phase, a series without a phase;
+* a missing or duplicate phase, a series without a phase while fewer than 10 phases are found
+  (once the 10 phase series are there, series without a phase, such as the average CT or the
+  MIP that clinical 4DCT exports carry, are left out and named in :attr:`FourDct.notes`; a
+  description naming an average or intensity projection, ``AVG``, ``Average``, ``MIP``,
+  ``MinIP``, ``AIP``, has no phase even if it quotes a percent range);
 * slices that are not axial head-first-supine (ImageOrientationPatient 1\\0\\0\\0\\1\\0), or
   orientations that differ between slices or series;
 * a series with a missing slice (a gap above 1.5 slice spacings), two slices at one position
   or uneven spacing; series whose grids (size, spacing, position) differ;
 * CT series of different Frames of Reference, or a structure set of another Frame of
   Reference than the CT (another study's contours);
-* (for the ROIs the import uses) a contour that is open (``OPEN_PLANAR``, ``OPEN_NONPLANAR``),
-  empty (fewer than 3 points), not planar or not on a CT slice, or an ROI without contours.
+* (for the ROIs the import uses, :func:`check_roi`) a contour that is open (``OPEN_PLANAR``,
+  ``OPEN_NONPLANAR``), crosses itself, is not planar or not on a CT slice, or an ROI without
+  contours. Degenerate contours (fewer than 3 points, or no area: the 1-2 point slivers that
+  mask-to-contour tools write as ``CLOSED_PLANAR``) enclose no voxel, so dropping them loses
+  nothing: :func:`drop_degenerate_contours` removes them and the import says how many per ROI.
 
 Axes: ipao's (cm; x right -> left, y posterior -> anterior, z inferior -> superior) are DICOM's
 patient coordinates (mm; +x left, +y posterior, +z superior) divided by 10 with y negated.
@@ -36,6 +43,11 @@ from .export import AXIAL_ORIENTATION
 
 N_PHASES = 10
 _PERCENT = re.compile(r"(\d{1,3}(?:\.\d+)?)\s*%")
+#: Series Descriptions of derived (phase-less) CTs of a 4DCT: average and intensity projections.
+_DERIVED = re.compile(r"(?<![a-z])(avg|average|ave|aip|mip|minip|max ?ip|min ?ip|mean)(?![a-z])", re.I)
+#: Points this close to one line (cm, 1e-4 mm: the second singular value of the centred
+#: points) enclose no area.
+COLLINEAR_TOL_CM = 1e-5
 POSITION_TOL_MM = 0.01
 
 
@@ -93,6 +105,7 @@ class FourDct:
     series: list[CtSeries]
     structure_set: StructureSet
     skipped_files: int = 0
+    notes: list[str] = field(default_factory=list)   # what was left out, one line each
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -108,7 +121,10 @@ class FourDct:
 
 
 def phase_of_description(description: str) -> int | None:
-    """Phase 0-9 of a Series Description's ``NN %`` (NN a multiple of 10 up to 90), else None."""
+    """Phase 0-9 of a Series Description's ``NN %`` (NN a multiple of 10 up to 90), else None
+    (also for an average or intensity projection: ``AVG``, ``MIP``, ...)."""
+    if _DERIVED.search(description or ""):
+        return None
     m = _PERCENT.search(description or "")
     if m is None:
         return None
@@ -202,21 +218,31 @@ def read_4dct(directory: str | Path, phase_map: dict[str, int] | None = None) ->
     # ---- phases ---------------------------------------------------------------------------
     phase_map = dict(phase_map or {})
     by_phase: dict[int, tuple[str, list]] = {}
+    unphased: list[tuple[str, list]] = []
     for uid, items in ct.items():
         desc = str(getattr(items[0][1], "SeriesDescription", "") or "")
         phase = phase_map.get(uid, phase_map.get(desc))
         if phase is None:
             phase = phase_of_description(desc)
         if phase is None:
-            raise IpaoError(f"{items[0][0].parent}: cannot tell the breathing phase of CT series "
-                            f"'{desc}' (no '0%'..'90%' in its Series Description); map it in "
-                            "[phases] of the import TOML")
+            unphased.append((desc, items))
+            continue
         if phase in by_phase:
             other = str(getattr(by_phase[phase][1][0][1], "SeriesDescription", ""))
             raise IpaoError(f"{directory}: duplicate phase {phase}: series '{other}' and "
                             f"'{desc}'")
         by_phase[phase] = (uid, items)
     missing = [p for p in range(N_PHASES) if p not in by_phase]
+    if unphased and missing:
+        desc, items = unphased[0]
+        raise IpaoError(f"{items[0][0].parent}: cannot tell the breathing phase of CT series "
+                        f"'{desc}' (no '0%'..'90%' in its Series Description); map it in "
+                        "[phases] of the import TOML")
+    notes = []
+    if unphased:
+        # the 10 phases are there: an average CT or MIP beside them adds nothing the import uses
+        names = ", ".join(f"'{d or 'no description'}' ({len(it)} slices)" for d, it in unphased)
+        notes.append(f"left out {len(unphased)} CT series without a breathing phase: {names}")
     if missing:
         raise IpaoError(f"{directory}: missing phase(s) {', '.join(map(str, missing))} "
                         f"(found {len(by_phase)} CT series, phases "
@@ -239,7 +265,8 @@ def read_4dct(directory: str | Path, phase_map: dict[str, int] | None = None) ->
     if sset.frame_uid != ref.frame_uid:
         raise IpaoError(f"{path}: the structure set's Frame of Reference {sset.frame_uid} is not "
                         f"the CT's ({ref.frame_uid}): it belongs to another scan")
-    return FourDct(directory=directory, series=series, structure_set=sset, skipped_files=skipped)
+    return FourDct(directory=directory, series=series, structure_set=sset, skipped_files=skipped,
+                   notes=notes)
 
 
 def _fmt(v) -> str:
@@ -356,18 +383,96 @@ def _read_structure_set(path: Path, ds) -> StructureSet:
                         rois=rois)
 
 
+def drop_degenerate_contours(roi: RoiContours) -> tuple[RoiContours, int]:
+    """``roi`` without its degenerate contours, and how many were dropped.
+
+    Degenerate: closed planar with fewer than 3 points, or all on one line (no area). Such a contour covers no voxel centre by the
+    even-odd rule, so the mask is the same with or without it. Open, non-planar or untyped
+    contours are kept for :func:`check_roi` to refuse: they may enclose area."""
+    keep = []
+    for k, ((_z, xy), kind, n) in enumerate(zip(roi.contours, roi.kinds, roi.n_points, strict=True)):
+        closed = kind == "CLOSED_PLANAR"
+        degenerate = closed and (n < 3 or _collinear(xy))
+        if not degenerate:
+            keep.append(k)
+    dropped = len(roi.contours) - len(keep)
+    if not dropped:
+        return roi, 0
+    out = RoiContours(name=roi.name, number=roi.number,
+                      contours=[roi.contours[k] for k in keep], kinds=[roi.kinds[k] for k in keep],
+                      n_points=[roi.n_points[k] for k in keep],
+                      nonplanar=[roi.nonplanar[k] for k in keep])
+    return out, dropped
+
+
+def _collinear(xy: np.ndarray) -> bool:
+    """True when the points lie on one line (within 1e-4 mm): no area whatever their order (a
+    zero signed area is not enough: a figure-eight has one)."""
+    p = np.asarray(xy, float)
+    if len(p) < 3:
+        return True
+    sv = np.linalg.svd(p - p.mean(axis=0), compute_uv=False)
+    return bool(sv[-1] < COLLINEAR_TOL_CM)
+
+
+def self_crossing(xy: np.ndarray) -> tuple[float, float] | None:
+    """A point (x, y cm) where the closed polygon ``xy`` (n, 2) crosses itself, else None.
+
+    Only proper crossings count (two non-adjacent edges meeting at an interior point of both):
+    edges that merely touch or run along each other, as tracers' outlines of one-voxel-wide
+    parts do, leave the even-odd fill well defined."""
+    p = np.asarray(xy, float)
+    n = len(p)
+    if n < 4:
+        return None
+    a, b = p, np.roll(p, -1, axis=0)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    d = b - a
+    idx = np.arange(n)
+    block = 512  # pairs in blocks: n^2 tests without an n^2 array for long outlines
+    for i0 in range(0, n, block):
+        i = idx[i0:i0 + block, None]
+        j = idx[None, :]
+        near = ((lo[i, 0] <= hi[j, 0]) & (lo[j, 0] <= hi[i, 0]) & (lo[i, 1] <= hi[j, 1])
+                & (lo[j, 1] <= hi[i, 1]) & (j > i + 1) & ~((i == 0) & (j == n - 1)))
+        ii, jj = np.nonzero(near)
+        if not ii.size:
+            continue
+        ii = ii + i0
+        den = d[ii, 0] * d[jj, 1] - d[ii, 1] * d[jj, 0]
+        ok = np.abs(den) > 1e-12
+        ii, jj, den = ii[ok], jj[ok], den[ok]
+        r = a[jj] - a[ii]
+        t = (r[:, 0] * d[jj, 1] - r[:, 1] * d[jj, 0]) / den
+        u = (r[:, 0] * d[ii, 1] - r[:, 1] * d[ii, 0]) / den
+        eps = 1e-9
+        hit = (t > eps) & (t < 1 - eps) & (u > eps) & (u < 1 - eps)
+        if hit.any():
+            k = int(np.argmax(hit))
+            x = a[ii[k]] + t[k] * d[ii[k]]
+            return float(x[0]), float(x[1])
+    return None
+
+
 def check_roi(roi: RoiContours, where: str) -> None:
-    """One-line error unless every contour of ``roi`` is closed, planar and has >= 3 points,
-    and there is at least one."""
+    """One-line error unless every contour of ``roi`` is closed, planar, has >= 3 points and
+    does not cross itself, and there is at least one (drop the degenerate ones first with
+    :func:`drop_degenerate_contours`)."""
     if not roi.contours:
         raise IpaoError(f"{where}: ROI '{roi.name}' has no contours")
-    for (z, _), kind, n, nonplanar in zip(roi.contours, roi.kinds, roi.n_points, roi.nonplanar,
-                                          strict=True):
+    for (z, xy), kind, n, nonplanar in zip(roi.contours, roi.kinds, roi.n_points, roi.nonplanar,
+                                           strict=True):
         at = f"z = {z:g} mm" if np.isfinite(z) else "a contour"
         if kind != "CLOSED_PLANAR":
             raise IpaoError(f"{where}: ROI '{roi.name}': {kind or 'untyped'} contour at {at}; the "
                             "import needs closed planar outlines (CLOSED_PLANAR)")
         if n < 3:
-            raise IpaoError(f"{where}: ROI '{roi.name}': empty contour ({max(n, 0)} points) at {at}")
+            raise IpaoError(f"{where}: ROI '{roi.name}': contour of {max(n, 0)} points at {at}; "
+                            "an outline needs 3 or more")
         if nonplanar:
             raise IpaoError(f"{where}: ROI '{roi.name}': contour at {at} is not in one axial plane")
+        cross = self_crossing(xy)
+        if cross is not None:
+            raise IpaoError(f"{where}: ROI '{roi.name}': contour at {at} crosses itself near "
+                            f"(x, y) = ({10 * cross[0]:.1f}, {-10 * cross[1]:.1f}) mm; redraw it as "
+                            "a simple outline (holes as contours of their own)")

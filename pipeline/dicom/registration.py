@@ -39,8 +39,11 @@ Quality reported per phase (:class:`RegistrationQuality`), inside the body:
 * residual: RMS HU difference between the reference and phase ``s`` before and after warping
   phase ``s`` by the field;
 * inverse consistency (``inverse_consistency = true``): phase ``s`` is registered back to the
-  reference independently, giving ``v_s``, and ``|u_s(x) + v_s(x + u_s(x))|`` (mean and max,
-  mm) measures how far the two are from being each other's inverse;
+  reference independently, giving ``v_s``, and ``|u_s(x) + v_s(x + u_s(x))|`` (mean, 95th
+  percentile and max, mm) measures how far the two are from being each other's inverse; where
+  it is large is named by the ROI holding most of the voxels at or above its 95th percentile
+  (each voxel counted in the first of :data:`IC_REGIONS` that contains it, else 'elsewhere in
+  the body') and that ROI's share of them;
 * the range of the Jacobian determinant of ``x -> x + u_s(x)`` (a value <= 0 is a fold).
 """
 
@@ -63,6 +66,15 @@ def _sitk():
     return sitk
 
 
+#: Where a large inverse-consistency error is reported, in this order of precedence.
+IC_REGIONS = ("CTV", "heart", "esophagus", "right lung", "left lung")
+#: The parameters each method uses (the others are recorded as not used).
+METHOD_PARAMETERS = {
+    "demons": ("shrink_factors", "iterations", "smoothing_mm", "update_smoothing_mm"),
+    "bspline": ("shrink_factors", "iterations", "bspline_spacing_mm", "sampling_fraction"),
+}
+
+
 @dataclass(frozen=True)
 class RegistrationConfig:
     """The ``[registration]`` table of the import TOML."""
@@ -82,6 +94,12 @@ class RegistrationConfig:
     # registered down to the finest level that fits, the field upsampled (module docstring)
     max_voxels: int = field(default=1_000_000, metadata=check(1000, 10**9))
     crop_margin_mm: float = field(default=20.0, metadata=check(0.0, 200.0))
+
+    def used_parameters(self) -> dict:
+        """The parameters of the method actually used (and the shared ones), for provenance:
+        a demons registration records no B-spline parameters and vice versa."""
+        own = {k for ks in METHOD_PARAMETERS.values() for k in ks} - set(METHOD_PARAMETERS[self.method])
+        return {k: v for k, v in vars(self).items() if k not in own}
 
     def validate(self) -> str | None:
         if len(self.shrink_factors) != len(self.iterations) or not self.shrink_factors:
@@ -105,11 +123,18 @@ class RegistrationQuality:
     seconds: float
     voxel_mm: float = 0.0          # the registration's voxel (the import grid's unless coarsened)
     box_voxels: int = 0            # voxels of the registration's box on the import grid
+    inverse_consistency_p95_mm: float = float("nan")
+    inverse_consistency_p95_region: str = ""   # the ROI holding most voxels >= the p95
+    inverse_consistency_p95_share: float = 0.0  # its share of those voxels, 0-1
 
     def line(self) -> str:
         ic = ("" if not np.isfinite(self.inverse_consistency_mean_mm) else
-              f", inverse consistency {self.inverse_consistency_mean_mm:.2f} mm mean / "
-              f"{self.inverse_consistency_max_mm:.2f} mm max")
+              f", inverse consistency {self.inverse_consistency_mean_mm:.2f} mean / "
+              f"{self.inverse_consistency_p95_mm:.2f} p95 / "
+              f"{self.inverse_consistency_max_mm:.2f} mm max"
+              + (f" (p95 and above: {100 * self.inverse_consistency_p95_share:.0f} % in "
+                 f"{self.inverse_consistency_p95_region})"
+                 if self.inverse_consistency_p95_region else ""))
         return (f"phase {self.phase}: residual {self.residual_before_hu:.1f} -> "
                 f"{self.residual_after_hu:.1f} HU RMS{ic}, det J {self.jacobian_min:.3f}.."
                 f"{self.jacobian_max:.3f} ({self.seconds:.1f} s"
@@ -233,10 +258,26 @@ def _levels(cfg: RegistrationConfig, finest: int) -> RegistrationConfig:
                    iterations=tuple(i for _, i in keep))
 
 
+def large_error_region(err: np.ndarray, region_of: np.ndarray, names: list[str]
+                       ) -> tuple[float, str, float]:
+    """95th percentile of ``err`` (per body voxel), the region holding most of the voxels at
+    or above it and that region's share of them. ``region_of``: each voxel's index in
+    ``names``."""
+    p95 = float(np.percentile(err, 95))
+    top = region_of[err >= p95]
+    counts = np.bincount(top, minlength=len(names))
+    k = int(np.argmax(counts))
+    return p95, names[k], float(counts[k] / max(top.size, 1))
+
+
 def register_phases(hu: list[np.ndarray], spacing_cm, origin_cm, reference_phase: int,
-                    body: np.ndarray, cfg: RegistrationConfig, progress=None
+                    body: np.ndarray, cfg: RegistrationConfig, progress=None,
+                    rois: dict[str, np.ndarray] | None = None
                     ) -> tuple[list[np.ndarray], list[np.ndarray | None], list[RegistrationQuality]]:
     """Register the reference phase to every phase.
+
+    ``rois`` (ipao names -> masks on the grid, optional) name where the inverse-consistency
+    error is large (:data:`IC_REGIONS`, module docstring).
 
     Returns ``(forward, backward, quality)``: per phase the displacement field (nx, ny, nz, 3)
     in cm on the reference grid (reference -> phase ``s``; zeros for the reference phase), the
@@ -267,6 +308,11 @@ def register_phases(hu: list[np.ndarray], spacing_cm, origin_cm, reference_phase
 
     idx = np.stack(np.meshgrid(*[np.arange(n, dtype=float) for n in shape], indexing="ij"), axis=-1)
     ref_clip = np.clip(hu[reference_phase], lo, hi)
+    regions = [r for r in IC_REGIONS if rois and r in rois]
+    names = [f"'{r}'" for r in regions] + ["the body outside them"]
+    region_of = np.full(int(body.sum()), len(regions), np.int64)
+    for k in reversed(range(len(regions))):  # the first region listed wins
+        region_of[rois[regions[k]][body]] = k
     forward, backward, quality = [], [], []
     for s, img in enumerate(imgs):
         t0 = time.perf_counter()
@@ -293,12 +339,18 @@ def register_phases(hu: list[np.ndarray], spacing_cm, origin_cm, reference_phase
             pts = idx[body] + u_mm[body] / sp_mm
             err = np.linalg.norm(u_mm[body] + sample_field(v_mm, pts), axis=1)
             ic_mean, ic_max = float(err.mean()), float(err.max())
+            p95, where, share = large_error_region(err, region_of, names)
             v_cm = v_mm / 10.0
         forward.append(u_mm / 10.0)
         backward.append(v_cm)
         quality.append(RegistrationQuality(s, before, after, ic_mean, ic_max,
                                            float(jac[body].min()), float(jac[body].max()),
                                            time.perf_counter() - t0, reg_voxel_mm, n_box))
+        if cfg.inverse_consistency:
+            q = quality[-1]
+            q.inverse_consistency_p95_mm = p95
+            q.inverse_consistency_p95_region = where
+            q.inverse_consistency_p95_share = share
         if progress is not None:
             progress(quality[-1])
     return forward, backward, quality

@@ -171,7 +171,7 @@ def _stages(phantom: str, n: int, workers: int, work: Path, cache: dict,
         imp_dir.mkdir(parents=True, exist_ok=True)
         _, report = import_dicom(dicom, cfg.source, imp_dir, import_toml=import_config,
                                  progress=lambda line: print(line, flush=True))
-        print(report.format_report(), flush=True)
+        print(report.format_report(registration=False), flush=True)  # the log printed them
         info = {"volumes_phantom_cm3": phantom_roi_volumes(ph),
                 "volumes_imported_cm3": {r: report.roi_volumes_cm3[r] for r in VOLUME_ROIS
                                          if r in report.roi_volumes_cm3},

@@ -2,9 +2,11 @@
 
 1. :func:`ipao.dicom.read.read_4dct` reads and checks the 10 phase series and the
    structure set (one-line errors, nothing written);
-2. :func:`ipao.dicom.anatomy.build_imported_patient` maps and fills the ROIs, reads the
-   CT numbers through the HU calibration and registers the reference phase to every phase
-   (the pull maps);
+2. :func:`ipao.dicom.anatomy.prepare_imported_patient` maps and fills the ROIs, finds the
+   tumour's lung and reads the CT numbers through the HU calibration; the plan's depths are
+   checked against the machine on the CTV (range shifters chosen); then
+   :func:`ipao.dicom.anatomy.register_imported_patient` registers the reference phase to every
+   phase (the pull maps);
 3. the plan geometry (fields, spot grid, energy layers) and the dose matrices are built as for
    a phantom (:func:`ipao.dose.plan_geometry.build_plan_geometry`,
    :func:`ipao.dose.generate.phase_matrix`), the rows being the reference-phase voxels of the
@@ -13,11 +15,18 @@
    Study, Series and SOP Instance UIDs, a SHA-256 per series and of the structure set, the
    calibration, the registration's parameters and quality, and no patient name or id.
 
-The patient TOML has the layout of ``data/phantoms/*.toml`` (a phantom file serves as is):
-``name`` (the output's stem), ``[patient]`` with ``mean_period_s`` and ``sd_period_s`` (the
-breathing statistics; ``motion_cm`` and ``ctv_volume_cm3``, when given, are shown beside the
-measured numbers) and ``[plan]`` (:class:`ipao.dose.plan_geometry.PlanConfig`); an
-``[anatomy]`` table is ignored.
+The patient TOML (``data/patients/example.toml``, each key commented): ``name`` (the
+output's stem), ``[patient]`` with ``mean_period_s`` and ``sd_period_s`` (the breathing
+statistics the study samples cycles from) and ``[plan]``
+(:class:`ipao.dose.plan_geometry.PlanConfig`: field angles, spot and layer spacing, margin,
+range shifters). A phantom file (``data/phantoms/*.toml``) serves too: its phantom-only keys
+(:data:`PHANTOM_ONLY_KEYS`: the ``[anatomy]`` table, the patient table's ``motion_cm``,
+``ctv_volume_cm3`` and ``target_spots``, which an import measures or does not use) are left
+out with one line naming them.
+
+Order: every check that needs no registration (the DICOM, the ROIs, the tumour's lung, the
+plan's depths against the machine on the CTV, range shifters) runs before it, so that bad
+input is refused in seconds, not after minutes of registration.
 """
 
 from __future__ import annotations
@@ -43,7 +52,6 @@ from .anatomy import (
     MAPPED_ROIS,
     GridConfig,
     ImportedPatient,
-    build_imported_patient,
     map_rois,
 )
 from .registration import RegistrationConfig
@@ -52,15 +60,16 @@ DEFAULT_IMPORT_CONFIG = "dicom_import.toml"
 N_PHASES = 10
 
 
+#: Keys of a phantom TOML an import does not use: table -> keys (None: the whole table).
+PHANTOM_ONLY_KEYS = {"anatomy": None, "patient": ("motion_cm", "ctv_volume_cm3", "target_spots")}
+
+
 @dataclass(frozen=True)
 class Breathing:
-    """``[patient]`` of the patient TOML: breathing statistics (and optional table values)."""
+    """``[patient]`` of the patient TOML: breathing statistics, s."""
 
     mean_period_s: float = field(metadata=check(0.0, 60.0, lo_open=True))
     sd_period_s: float = field(metadata=check(0.0, 60.0))
-    motion_cm: float = field(default=0.0, metadata=check(0.0, 10.0))
-    ctv_volume_cm3: float = field(default=0.0, metadata=check(0.0, 5000.0))
-    target_spots: int = field(default=0, metadata=check(0, 10**6))
 
     def validate(self) -> str | None:
         if self.mean_period_s - 2.0 * self.sd_period_s < MIN_PERIOD_S:
@@ -78,6 +87,7 @@ class ImportSettings:
     synonyms: dict[str, list[str]]
     phases: dict[str, int]
     sources: list[str]
+    notes: list[str] = field(default_factory=list)   # keys left out, one line
 
 
 def load_import_settings(patient_toml: str | Path, import_toml: str | Path | None = None
@@ -95,7 +105,18 @@ def load_import_settings(patient_toml: str | Path, import_toml: str | Path | Non
     name = check_phantom_name(table["name"], f"{src}: name")
     if not isinstance(table.get("patient"), dict):
         raise ConfigError(f"{src}: missing required table 'patient' (mean_period_s, sd_period_s)")
-    breathing = build(Breathing, table["patient"], src, "patient.")
+    patient_table = dict(table["patient"])
+    ignored = ["[anatomy]"] if "anatomy" in table else []
+    for key in PHANTOM_ONLY_KEYS["patient"]:
+        if key in patient_table:
+            patient_table.pop(key)
+            ignored.append(f"patient.{key}")
+    notes = []
+    if ignored:
+        notes.append(f"{src}: left out the phantom-only {', '.join(ignored)} (an import measures "
+                     "the motion and the CTV and plans every spot the target needs; "
+                     "data/patients/example.toml lists the keys it uses)")
+    breathing = build(Breathing, patient_table, src, "patient.")
     if not isinstance(table.get("plan", {}), dict):
         raise ConfigError(f"{src}: plan: expected a table")
     plan = build(PlanConfig, table.get("plan", {}), src, "plan.")
@@ -131,7 +152,8 @@ def load_import_settings(patient_toml: str | Path, import_toml: str | Path | Non
             raise ConfigError(f"{isrc}: phases.'{key}': expected a phase 0..9")
         phases[key] = value
     return ImportSettings(name=name, breathing=breathing, plan=plan, grid=grid,
-                          registration=reg, synonyms=synonyms, phases=phases, sources=sources)
+                          registration=reg, synonyms=synonyms, phases=phases, sources=sources,
+                          notes=notes)
 
 
 @dataclass
@@ -146,7 +168,7 @@ class ImportReport:
     itv_source: str = ""
     quality: list = field(default_factory=list)
     motion_cm: float = 0.0
-    table_motion_cm: float = 0.0
+    range_shifter_wet_cm: tuple = ()
     n_rows: int = 0
     n_spots: int = 0
     n_layers: int = 0
@@ -155,7 +177,9 @@ class ImportReport:
     file_bytes: int = 0
     patient: ImportedPatient | None = None   # the anatomy and registration, for tests
 
-    def format_report(self) -> str:
+    def format_report(self, registration: bool = True) -> str:
+        """The final report; ``registration``: with the per-phase registration lines (leave
+        them out when the progress log has printed them)."""
         shape = "x".join(map(str, self.grid_shape))
         lines = [f"patient {self.name}: grid {shape} of {10 * self.voxel_size_cm:g} mm, "
                  f"{self.n_rows} voxel rows, {self.n_spots} spots in {self.n_layers} energy "
@@ -164,11 +188,13 @@ class ImportReport:
             src = self.roi_sources.get(roi, "derived")
             lines.append(f"  {roi:<14} {v:10.2f} cm3  ({src})")
         lines.append(f"  tumour lung: {self.tumour_lung}; ITV from the {self.itv_source}")
-        motion = f"  motion (ITV, phase 5 -> 0): {self.motion_cm:.3f} cm measured"
-        if self.table_motion_cm:
-            motion += f" (patient table {self.table_motion_cm:.3f} cm)"
-        lines.append(motion)
-        lines.extend(f"  registration {q.line()}" for q in self.quality if q.phase is not None)
+        lines.append(f"  motion (ITV, phase 5 -> 0): {self.motion_cm:.3f} cm measured")
+        if any(self.range_shifter_wet_cm):
+            lines.append("  range shifter (cm WET) per field: "
+                         + ", ".join(f"{w:g}" for w in self.range_shifter_wet_cm))
+        if registration:
+            lines.extend(f"  registration {q.line()}" for q in self.quality
+                         if q.phase is not None)
         if self.path is not None:
             lines.append(f"  wrote {self.path} ({self.file_bytes / 1e6:.1f} MB) in "
                          + ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items()))
@@ -198,20 +224,25 @@ def import_dose_rows(patient: ImportedPatient) -> tuple[np.ndarray, dict[str, np
 
 def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str | Path,
                  import_toml: str | Path | None = None, calibration: str | Path | None = None,
-                 beam_model=None, progress=None) -> tuple[Path, ImportReport]:
-    """Read, register, plan and compute; write ``<out_dir>/<name>.h5`` (see the module
-    docstring). ``progress``: called with a line of text as the stages advance."""
+                 beam_model=None, progress=None, warn=None) -> tuple[Path, ImportReport]:
+    """Read, check, register, plan and compute; write ``<out_dir>/<name>.h5`` (module
+    docstring). ``progress``: called with a line of text as the stages advance; ``warn``:
+    called with each line about input left out or chosen for the user (degenerate contours,
+    phase-less series, phantom-only keys, range shifters; default: ``progress``)."""
     from ..core.atomic import check_output_path
     from ..core.provenance import provenance
     from ..core.store import SpotData, write_spot_data
     from ..dose.beam_model import load_default_beam_model
     from ..dose.generate import phase_matrix
     from ..dose.influence import DEFAULT_REL_CUTOFF
-    from ..dose.plan_geometry import build_plan_geometry
+    from ..dose.plan_geometry import build_plan_geometry, field_depths, field_range_shifter
+    from ..dose.plan_geometry import target_mask as plan_target
+    from .anatomy import prepare_imported_patient, register_imported_patient
     from .hu_calibration import load_calibration
     from .read import read_4dct
 
     say = progress or (lambda _line: None)
+    note = warn or say
     t0 = time.perf_counter()
     settings = load_import_settings(patient_toml, import_toml)
     cal = load_calibration(calibration)
@@ -219,21 +250,46 @@ def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str |
     out = Path(out_dir) / f"{settings.name}.h5"
     check_output_path(out, inputs=[patient_toml, import_toml, calibration], what="spot-data file")
     ct = read_4dct(dicom_dir, settings.phases)
-    t_read = time.perf_counter()
+    # said once the checks have passed: a refusal stays one line
+    pending = settings.notes + ct.notes
     say(f"read 10 phases of {'x'.join(map(str, ct.shape))} voxels and "
-        f"{len(ct.structure_set.rois)} ROIs; registering")
-    patient = build_imported_patient(settings.name, ct, cal, settings.synonyms, settings.grid,
-                                     settings.registration,
-                                     progress=lambda q: say(f"  registration {q.line()}"))
+        f"{len(ct.structure_set.rois)} ROIs")
+    patient = prepare_imported_patient(settings.name, ct, cal, settings.synonyms, settings.grid,
+                                       warn=pending.append)
+    # the plan's depths against the machine on the target known now (the structure set's ITV,
+    # else the CTV), before minutes of registration
+    pc = settings.plan
+    pre = field_depths(patient, pc, patient.rsps, plan_target(patient, pc.target_margin_cm))
+    for f, (angle, depths) in enumerate(zip(pc.gantry_deg, pre, strict=True)):
+        if field_range_shifter(str(patient_toml), f, angle, depths, pc, bm, auto=True) > 0:
+            if pc.range_shifter_of(f) == 0:
+                pending.append(f"field {f} (gantry {angle:g}): the target reaches "
+                               f"{float(depths.min()):.2f} cm WET, above the lowest energy's "
+                               "range: a range shifter will be chosen after the registration")
+    for line in pending:
+        note(line)
+    t_read = time.perf_counter()
+    say("registering the reference phase to every phase")
+    register_imported_patient(patient, settings.registration,
+                              progress=lambda q: say(f"  registration {q.line()}"))
     t_reg = time.perf_counter()
     rsp = patient.rsps
-    plan = build_plan_geometry(patient, settings.plan, rsp_phases=rsp, beam_model=bm)
+    plan = build_plan_geometry(patient, pc, rsp_phases=rsp, beam_model=bm,
+                               auto_range_shifter=True)
+    e_lo = bm.energy_range_mev[0]
+    for f, wet in enumerate(plan.range_shifter_wet_cm):
+        if wet > 0 and pc.range_shifter_of(f) == 0:
+            depth = float(plan.depth_cm[plan.field == f].min())
+            note(f"field {f} (gantry {plan.gantry_deg[f]:g}): shallowest layer at {depth:.2f} cm "
+                 f"WET, above the lowest energy's range ({e_lo:g} MeV); a range shifter of "
+                 f"{wet:g} cm WET at {pc.range_shifter_distance_cm:g} cm from the isocentre "
+                 "is used (set [plan] range_shifter_wet_cm to choose another)")
     voxel_index, rois = import_dose_rows(patient)
     report = ImportReport(name=settings.name, grid_shape=patient.grid.shape,
                           voxel_size_cm=patient.grid.voxel_size_cm,
                           tumour_lung=patient.tumour_lung, itv_source=patient.itv_source,
                           quality=patient.quality, motion_cm=patient.motion_measure_cm(),
-                          table_motion_cm=settings.breathing.motion_cm,
+                          range_shifter_wet_cm=tuple(float(w) for w in plan.range_shifter_wet_cm),
                           n_rows=int(voxel_index.size), n_spots=plan.n_spots,
                           n_layers=plan.n_layers,
                           field_angles_deg=tuple(float(a) for a in plan.gantry_deg))
@@ -255,6 +311,8 @@ def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str |
             "import_config_hash": config_hash(settings.registration) + config_hash(settings.grid),
             "hu_calibration": cal.name, "hu_calibration_source": cal.source,
             "beam_model": str(bm.name), "rel_cutoff": float(DEFAULT_REL_CUTOFF),
+            "range_shifter_wet_cm": ",".join(f"{w:g}" for w in plan.range_shifter_wet_cm),
+            "range_shifter_distance_cm": float(pc.range_shifter_distance_cm),
             "isocentre_cm": ",".join(f"{v:.6f}" for v in plan.isocentre_cm),
             "dicom_study_uid": ct.series[0].study_uid,
             "dicom_frame_of_reference_uid": ct.series[0].frame_uid,
@@ -264,16 +322,22 @@ def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str |
             "tumour_lung": patient.tumour_lung, "itv_source": patient.itv_source,
             "motion_measured_cm": report.motion_cm,
             "roi_names": ";".join(f"{k}={v}" for k, v in mapped.items())}
+    if ct.notes:
+        prov["dicom_left_out"] = "; ".join(ct.notes)
     for s in ct.series:
         prov[f"dicom_phase_{s.phase:02d}_series_uid"] = s.series_uid
         prov[f"dicom_phase_{s.phase:02d}_sha256"] = s.sha256
     for q in patient.quality:
+        where = (f"; p95 {q.inverse_consistency_p95_mm:.3f} mm, "
+                 f"{100 * q.inverse_consistency_p95_share:.0f} % of the voxels >= p95 in "
+                 f"{q.inverse_consistency_p95_region}" if q.inverse_consistency_p95_region else "")
         prov[f"registration_phase_{q.phase:02d}"] = (
             f"residual {q.residual_before_hu:.2f}->{q.residual_after_hu:.2f} HU; inverse "
             f"consistency {q.inverse_consistency_mean_mm:.3f}/{q.inverse_consistency_max_mm:.3f} "
-            f"mm; det J {q.jacobian_min:.4f}..{q.jacobian_max:.4f}; on {q.voxel_mm:.3f} mm voxels, "
-            f"{q.box_voxels} voxels of the import grid")
-    for k, v in vars(settings.registration).items():
+            f"mm{where}; det J {q.jacobian_min:.4f}..{q.jacobian_max:.4f}; on {q.voxel_mm:.3f} "
+            f"mm voxels, {q.box_voxels} voxels of the import grid")
+    # the parameters of the method used only (no B-spline parameters for a demons run)
+    for k, v in settings.registration.used_parameters().items():
         prov[f"registration_{k}"] = ",".join(map(str, v)) if isinstance(v, tuple) else v
     grid = patient.grid
     data = SpotData(
@@ -301,6 +365,6 @@ def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str |
     report.patient = patient
     report.file_bytes = Path(path).stat().st_size
     t_end = time.perf_counter()
-    report.seconds = {"read": t_read - t0, "rois + registration": t_reg - t_read,
+    report.seconds = {"read + checks": t_read - t0, "registration": t_reg - t_read,
                       "plan + dose": t_end - t_reg}
     return Path(path), report
