@@ -7,6 +7,7 @@
     ipao evaluate    replay breathing scenarios (and run IPAO) -> results/<phantom>/
     ipao report      tables and figures -> results/
     ipao export-dicom  a phantom as a DICOM 4DCT + RT Structure Set
+    ipao export-plan   a spot file's plans and doses as DICOM RT Ion Plan + RT Dose
     ipao import      a DICOM 4DCT + RT Structure Set -> <name>.h5 (as generate)
     ipao validate-dose  the dose engine against Monte Carlo (MCsquare) -> results/mc/
 """
@@ -23,6 +24,7 @@ from ipao.cli import (
     bench,
     evaluate,
     export_dicom,
+    export_plan,
     generate,
     import_dicom,
     optimize,
@@ -79,6 +81,7 @@ COMMANDS = [
     ("report", report.report),
     ("bench", bench.bench),
     ("export-dicom", export_dicom.export_dicom),
+    ("export-plan", export_plan.export_plan),
     ("import", import_dicom.import_dicom),
     ("validate-dose", validate_dose.validate_dose),
 ]
