@@ -202,7 +202,8 @@ def test_tcia_export_imports_first_time(files):
     data = read_spot_data(files / "out" / "syn.h5")
     prov = data.provenance
     assert prov["registration_method"] == "demons" and "registration_smoothing_mm" in prov
-    assert not any("bspline" in k or "sampling_fraction" in k for k in prov)
+    assert not any("bspline" in k or "sampling_fraction" in k or "lung_threshold" in k
+                   for k in prov)
     assert "AVG" in prov["dicom_left_out"]
     assert prov["tumour_lung"] == "right lung" and prov["range_shifter_wet_cm"] == "0"
     # the tumour moves 6 mm along z between phase 0 and phase 5
@@ -256,3 +257,47 @@ def test_inverse_consistency_says_where_it_is_large(files):
     assert " p95 / " in line and "p95 and above:" in line
     prov = read_spot_data(files / "out" / "syn.h5").provenance
     assert "% of the voxels >= p95 in" in prov["registration_phase_05"]
+
+
+def test_lung_region_finds_the_lungs_with_the_tumour(tmp_path):
+    from ipao.dicom.registration import lung_region
+    an = synth.Anatomy()
+    hu = synth.hu_volume(an, 0)
+    hu[:, :2, :] = -3024.0   # padding at the grid's edge: the outside air, not a lung
+    lung = lung_region(hu, -350.0)
+    (ax, ay, az), _ = synth._axes()
+    xyz = np.meshgrid(ax, ay, az, indexing="ij")
+    want = np.zeros(hu.shape, bool)
+    for e in an.lungs.values():
+        want |= synth._inside(xyz, e)
+    want &= ~synth._inside(xyz, an.heart)   # the heart is drawn over the lungs' edge
+    want[:, :2, :] = False
+    assert synth._inside(xyz, synth.tumour_at(an, 0)).sum() > 20
+    assert np.array_equal(lung, want)   # the tumour, inside the right lung, is a hole filled
+
+
+def test_sliding_lungs_registration_follows_the_tumour(files):
+    """`sliding_lungs = true`: inside and outside the lungs registered apart and joined; the
+    CTV's displacement at the largest motion follows the tumour (6 mm along z), as the whole
+    registration does, and the provenance records the set-up."""
+    from ipao.core.store import read_spot_data
+    from ipao.dicom.spot_import import import_dicom
+    from ipao.dose import BeamModel
+    dicom = synth.write_case(files / "dicom", "flat")
+    shift = {}
+    for name, extra in (("whole", ""), ("sliding", "sliding_lungs = true\n")):
+        (files / f"{name}.toml").write_text(FAST + extra)
+        out = files / name
+        out.mkdir()
+        _, rep = import_dicom(dicom, files / "patient.toml", out,
+                              import_toml=files / f"{name}.toml",
+                              beam_model=BeamModel.from_toml(files / "machine.toml"))
+        p = rep.patient
+        pts = p.grid.centres(np.flatnonzero(p.masks["CTV"].ravel()))
+        shift[name] = 10 * (p.pull_points(5, pts) - pts).mean(axis=0)
+    print({k: v.round(2).tolist() for k, v in shift.items()})
+    for v in shift.values():
+        assert 3.0 <= v[2] <= 7.5 and abs(v[0]) < 1.0 and abs(v[1]) < 1.0
+    prov = read_spot_data(files / "sliding" / "syn.h5").provenance
+    assert prov["registration_sliding_lungs"] in (True, 1, "True", "1")
+    assert "registration_lung_threshold_hu" in prov

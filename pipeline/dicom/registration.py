@@ -87,6 +87,10 @@ class RegistrationConfig:
     intensity_window_hu: tuple[float, ...] = field(default=(-600.0, 100.0),
                                                   metadata=check(-2000.0, 5000.0))
     inverse_consistency: bool = True
+    # register inside the lungs and outside them separately and join the fields at the
+    # reference phase's lung boundary (lets the lung slide along the chest wall; twice the time)
+    sliding_lungs: bool = False
+    lung_threshold_hu: float = field(default=-350.0, metadata=check(-1000.0, 0.0))
     # bspline: control-point spacing of the finest grid, mm; optimiser iterations per level
     bspline_spacing_mm: float = field(default=20.0, metadata=check(2.0, 200.0))
     sampling_fraction: float = field(default=0.25, metadata=check(0.01, 1.0))
@@ -99,6 +103,8 @@ class RegistrationConfig:
         """The parameters of the method actually used (and the shared ones), for provenance:
         a demons registration records no B-spline parameters and vice versa."""
         own = {k for ks in METHOD_PARAMETERS.values() for k in ks} - set(METHOD_PARAMETERS[self.method])
+        if not self.sliding_lungs:
+            own.add("lung_threshold_hu")
         return {k: v for k, v in vars(self).items() if k not in own}
 
     def validate(self) -> str | None:
@@ -218,6 +224,45 @@ def _register(sitk, fixed, moving, cfg: RegistrationConfig):
     return (_bspline if cfg.method == "bspline" else _demons)(sitk, fixed, moving, cfg)
 
 
+def lung_region(hu: np.ndarray, threshold_hu: float) -> np.ndarray:
+    """The lungs of a CT, tumour included: below ``threshold_hu``, not connected to the air
+    around the body, holes filled slice by slice (a tumour in the lung is a hole of it), parts
+    under 5 % of the largest left out (gas in the bowel)."""
+    low = hu < threshold_hu
+    lab, n = ndimage.label(low)
+    if n == 0:
+        return low
+    # the air around the body touches the grid's edge
+    edge = np.unique(np.concatenate([lab[[0, -1]].ravel(), lab[:, [0, -1]].ravel(),
+                                     lab[:, :, [0, -1]].ravel()]))
+    sizes = ndimage.sum_labels(low, lab, index=np.arange(1, n + 1))
+    sizes[edge[edge > 0] - 1] = 0
+    keep = np.flatnonzero(sizes >= 0.05 * max(sizes.max(), 1)) + 1
+    lung = np.isin(lab, keep) & (sizes.max() > 0)
+    for k in range(lung.shape[2]):
+        lung[:, :, k] = ndimage.binary_fill_holes(lung[:, :, k])
+    return lung
+
+
+def _sliding(sitk, fixed_hu, moving_hu, spacing_mm, origin_mm, cfg: RegistrationConfig):
+    """Displacement field (mm, ipao axes) of a registration inside the lungs and one outside
+    them, joined at the fixed image's lung boundary: each side sees the other as a constant
+    (soft tissue for the lung's registration, lung for the rest), so neither drags the other
+    across the sliding interface through the smoothing."""
+    lo, hi = cfg.intensity_window_hu
+    f = np.clip(fixed_hu, lo, hi)
+    m = np.clip(moving_hu, lo, hi)
+    lf = lung_region(fixed_hu, cfg.lung_threshold_hu)
+    lm = lung_region(moving_hu, cfg.lung_threshold_hu)
+    inside = [_image(sitk, np.where(mask, v, hi), spacing_mm, origin_mm)
+              for v, mask in ((f, lf), (m, lm))]
+    outside = [_image(sitk, np.where(mask, lo, v), spacing_mm, origin_mm)
+               for v, mask in ((f, lf), (m, lm))]
+    u_in = _field_array(sitk, _register(sitk, *inside, cfg))
+    u_out = _field_array(sitk, _register(sitk, *outside, cfg))
+    return np.where(lf[..., None], u_in, u_out)
+
+
 def sample_field(u: np.ndarray, index_coords: np.ndarray) -> np.ndarray:
     """Trilinear samples (n, 3) of a vector field ``u`` (nx, ny, nz, 3) at continuous voxel-
     index coordinates (n, 3); outside the grid the nearest edge value."""
@@ -303,7 +348,12 @@ def register_phases(hu: list[np.ndarray], spacing_cm, origin_cm, reference_phase
     full_like = _image(sitk, np.zeros(shape, np.float32), sp_mm, o_mm)
 
     def field(fixed, moving):
-        u = _field_array(sitk, _register(sitk, fixed, moving, run_cfg))
+        if cfg.sliding_lungs:
+            a, b = (hu[next(i for i, im in enumerate(imgs) if im is which)][box]
+                    for which in (fixed, moving))
+            u = _sliding(sitk, a, b, sp_mm, o_mm + start * sp_mm, run_cfg)
+        else:
+            u = _field_array(sitk, _register(sitk, fixed, moving, run_cfg))
         return np.pad(u, [*pad, (0, 0)], mode="edge") if any(p != (0, 0) for p in pad) else u
 
     idx = np.stack(np.meshgrid(*[np.arange(n, dtype=float) for n in shape], indexing="ij"), axis=-1)
