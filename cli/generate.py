@@ -38,8 +38,34 @@ def generate(
         "pencil-v1", "--engine",
         help="Dose engine: pencil-v1 (default, the published results), pencil-v2 (geometric "
              "Fermi-Eyges spread by material, voxel-mean dose) or pencil-v2-sub (v2 with 3x3 "
-             "sub-beams, for measurement); docs/method.md §4.2; a non-default engine writes "
+             "sub-beams, for measurement), mcsquare (Monte Carlo beamlets of the spots of a "
+             "plan of --spots-from); docs/method.md §4.2; a non-default engine writes "
              "<phantom>-<engine>.h5."),
+    spots_from: Path = typer.Option(
+        None, "--spots-from",
+        help="--engine mcsquare: the analytical spot file whose stored plan (--plan) gives the "
+             "spots MC computes; writes <its stem>-mcsquare.h5 with its voxel rows."),
+    plan: str = typer.Option("4dro", "--plan", help="--engine mcsquare: the plan of --spots-from "
+                             "whose spot set is computed."),
+    primaries: float = typer.Option(
+        5000, "--primaries-per-spot", help="--engine mcsquare: MCsquare primaries per spot."),
+    batch_spots: int = typer.Option(
+        128, "--batch-spots", help="--engine mcsquare: spots per MCsquare run (one work unit "
+                                   "per phase, field and batch; each cached, so a killed run resumes)."),
+    threads: int = typer.Option(
+        None, "--threads", help="--engine mcsquare: MCsquare threads per run (default: the "
+                                "local cores)."),
+    scheduler: str = typer.Option(
+        None, "--scheduler", help="--engine mcsquare: run the units on this Dask scheduler "
+                                  "(tcp://host:port; a shared file system for --mc-cache)."),
+    seed: int = typer.Option(1, "--seed", help="--engine mcsquare: the seed every unit's "
+                                               "RNG_Seed derives from."),
+    mc_cache: Path = typer.Option(
+        Path("data/mc-cache"), "--mc-cache", help="--engine mcsquare: where finished units are "
+                                                  "kept (resume)."),
+    mcsquare: Path = typer.Option(
+        None, "--mcsquare", help="--engine mcsquare: the MCsquare directory (default "
+                                 "$IPAO_MCSQUARE, else ./.mcsquare; `make mc-env`)."),
     extend: Path = typer.Option(
         None, "--extend",
         help="Add the --extra-amplitudes phases to this existing spot-data file of the phantom "
@@ -60,6 +86,13 @@ def generate(
         raise IpaoError(f"--motion-scale must be a number in [0, 3], got {motion_scale}")
     if lung_texture is not None and not (math.isfinite(lung_texture) and 0.0 <= lung_texture <= 1.0):
         raise IpaoError(f"--lung-texture must be a number in [0, 1], got {lung_texture}")
+    if engine == "mcsquare":
+        _generate_mc(phantom, out, spots_from, plan, primaries, batch_spots, threads, scheduler,
+                     seed, mc_cache, mcsquare, beam_model, quiet, motion_scale, lung_texture,
+                     extra_amplitudes, extend)
+        return
+    if spots_from is not None:
+        raise IpaoError("--spots-from is for --engine mcsquare")
     from ipao.dose.engine import engine_options
     engine_options(engine)  # one-line error for an unknown engine
     from ipao.dose.generate import check_extra_amplitudes
@@ -123,3 +156,64 @@ def generate(
             failed.append(cfg.name)
     if failed:
         raise IpaoError(f"phantom(s) {', '.join(failed)} outside the matching tolerances (see above)")
+
+
+def _generate_mc(phantom, out, spots_from, plan, primaries, batch_spots, threads, scheduler,
+                 seed, mc_cache, mcsquare, beam_model, quiet, motion_scale, lung_texture,
+                 extra_amplitudes, extend) -> None:
+    """``--engine mcsquare``: MC beamlets of the spots of a plan of ``--spots-from``
+    (:mod:`ipao.dose.mc_spot_data`)."""
+    import math
+    import os
+
+    from ipao.core.atomic import check_output_path
+    from ipao.core.config import output_data_dir
+    from ipao.dose.mc_spot_data import (
+        McSettings,
+        check_settings,
+        generate_mc_spot_data,
+        mc_output_path,
+    )
+    from ipao.dose.mcsquare import find_mcsquare
+
+    if spots_from is None:
+        raise IpaoError("--engine mcsquare needs --spots-from FILE (an analytical spot file with "
+                        "a stored plan: MC computes that plan's spots)")
+    if motion_scale != 1.0 or lung_texture is not None or extra_amplitudes.strip() or extend:
+        raise IpaoError("--engine mcsquare takes the phantom of --spots-from as it is; "
+                        "--motion-scale, --lung-texture, --extra-amplitudes and --extend do not apply")
+    if not (math.isfinite(primaries) and primaries == int(primaries)):
+        raise IpaoError(f"--primaries-per-spot must be a whole number, got {primaries}")
+    s = McSettings(spots_from=spots_from, plan=plan, primaries=int(primaries),
+                   batch_spots=batch_spots, threads=threads or (os.cpu_count() or 1), seed=seed,
+                   scheduler=scheduler, cache_dir=mc_cache, mcsquare_dir=mcsquare,
+                   progress=not quiet)
+    check_settings(s)
+    find_mcsquare(mcsquare)  # one line when MCsquare is absent, before anything is built
+    if phantom not in ("all",):
+        from ipao.core.store import read_spot_data
+        name = read_spot_data(spots_from, matrices=False).name
+        if phantom != name:
+            raise IpaoError(f"--phantom {phantom}: --spots-from {spots_from} is phantom {name}")
+    out_dir = out if out is not None else output_data_dir()
+    if out_dir.exists() and not out_dir.is_dir():
+        raise IpaoError(f"{out_dir}: --out must be a directory")
+    target = mc_output_path(spots_from, out_dir)
+    check_output_path(target, inputs=[spots_from], what="spot-data file")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    bm = None
+    if beam_model is not None:
+        from ipao.dose import BeamModel
+        bm = BeamModel.from_toml(beam_model)
+    from ipao.dicom.hu_calibration import load_calibration
+    executor = None
+    if scheduler:
+        from ipao.evaluate.dask_executor import DaskExecutor
+        executor = DaskExecutor(scheduler=scheduler)
+    try:
+        report = generate_mc_spot_data(s, target, load_calibration(), beam_model=bm,
+                                       executor=executor)
+    finally:
+        if executor is not None:
+            executor.close()
+    typer.echo("\n".join(report.lines))
