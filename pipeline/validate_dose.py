@@ -381,10 +381,28 @@ def _summary_markdown(name, spot_rows, plan_rows, depth_rows, stats, header) -> 
     out.append("| gamma 3 %/3 mm (%) " + both("gamma_3_3", signed=False))
     out.append("| gamma 2 %/2 mm (%) " + both("gamma_2_2", signed=False))
     out.append("| CTV integral dose (ratio) " + both("ctv_integral_ratio", signed=False))
-    flagged = [r["spot"] for r in p if r["double_peak_mc"] or r["double_peak_ipao"]]
-    if flagged:
-        out.append("")
-        out.append(f"Double-peaked depth-dose curves (R80 ill-defined) in the phantom: spots {flagged}.")
+    into = [r["ctv_integral_ratio"] for r in p if r["class"] in ("ctv", "lung-beyond")]
+    out.append(f"| CTV integral dose (ratio), spots stopping in or beyond the CTV | - | "
+               f"{_fmt_range(into, False)} |")
+    if p:
+        out += ["", "Phantom spots by where the central axis stops:", "",
+                "| class | spots | lung path (cm) | sigma at the peak (ratio) | R80 IDD, WE (mm) "
+                "| central-axis R80, WE (mm) | gamma 2 %/2 mm (%) |", "|---|---|---|---|---|---|---|"]
+        for c in dict.fromkeys(r["class"] for r in p):
+            rows = [r for r in p if r["class"] == c]
+            lung = [r["lung_path_cm"] for r in rows]
+            out.append(f"| {c} | {len(rows)} | {min(lung):.1f}-{max(lung):.1f} | "
+                       f"{_fmt_range([r['sigma_ratio'] for r in rows], False)} | "
+                       f"{_fmt_range([r['r80_idd_we_diff_mm'] for r in rows])} | "
+                       f"{_fmt_range([r['r80_cax_we_diff_mm'] for r in rows])} | "
+                       f"{_fmt_range([r['gamma_2_2'] for r in rows], False)} |")
+    for what, a, b in (("laterally integrated", "double_peak_ipao", "double_peak_mc"),
+                       ("central-axis", "double_peak_cax_ipao", "double_peak_cax_mc")):
+        flagged = [r["spot"] for r in p if r.get(a) or r.get(b)]
+        if flagged:
+            out.append("")
+            out.append(f"Spots whose {what} depth dose has two separate parts above 80 % (R80 "
+                       f"ill-defined) in the phantom: {flagged}.")
     if plan_rows:
         out += ["", "| plan, field | medium | D98 | D50 | D2 | mean | high-dose ratio | gamma 3/3 (CTV) | gamma 2/2 (CTV) |",
                 "|---|---|---|---|---|---|---|---|---|"]

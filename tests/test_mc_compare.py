@@ -224,6 +224,28 @@ def test_make_mc_env_unpacks_only_the_mcsquare_folder(tmp_path):
     assert mcs.find_mcsquare(dest).materials_dir == dest / "Materials"
 
 
+def test_the_cache_key_is_the_inputs_but_the_thread_count_and_seeds_are_fixed(tmp_path):
+    from ipao.validate_dose import run_seed
+
+    (tmp_path / "MCsquare_linux").write_bytes(b"binary")
+    inst = mcs.McsquareInstall(tmp_path, tmp_path / "MCsquare_linux", tmp_path / "Materials")
+    grid = Grid((6, 5, 4), 0.3, (0.0, 0.0, 0.0))
+    ct = mcs.McsquareCT("water", np.zeros(grid.shape, np.float32),
+                        mio.water_calibration(_fake_materials()), grid)
+    f = [mio.McField(180.0, (0.8, 0.6, 0.5), np.array([100.0]), np.zeros(1), np.zeros(1), np.ones(1))]
+    bm = load_default_beam_model()
+    keys = {}
+    for threads, prim, seed in ((1, 1000, 5), (2, 1000, 5), (2, 2000, 5), (2, 1000, 6)):
+        eng = mcs.McsquareEngine(inst, bm, threads=threads)
+        keys[(threads, prim, seed)] = eng.key(ct, eng.inputs(ct, f, prim, seed))
+    assert keys[(1, 1000, 5)] == keys[(2, 1000, 5)]
+    assert len({keys[(2, 1000, 5)], keys[(2, 2000, 5)], keys[(2, 1000, 6)]}) == 3
+    seeds = {run_seed(1, k, i) for k in ("spot-phantom", "spot-water", "plan-phantom", "plan-water")
+             for i in range(200)}
+    assert len(seeds) == 800 and min(seeds) >= 1 and run_seed(1, "spot-water", 7) == run_seed(
+        1, "spot-water", 7)
+
+
 # --------------------------------------------------------------------------- the command
 def _invoke(*args):
     r = CliRunner().invoke(app, ["validate-dose", *map(str, args)])

@@ -20,8 +20,10 @@ MU of the beam data library, in proportion to which MCsquare samples its primari
 
 Units: cm and MeV at this module's interface, mm inside MCsquare's files.
 """
+
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -350,8 +352,12 @@ class McsquareEngine:
                 return run
             except (OSError, KeyError, ValueError):
                 pass  # unreadable cache entry: run again, overwrite it
+        identity = self._identity
         run = self._run_binary(ct, fields, files, key, int(seed))
         run.label = label
+        if self._identity != identity:  # fell back to the generic build: its own key
+            run.key = key = self.key(ct, files)
+            cache = self._cache_file(key)
         if cache is not None:
             from ..core.atomic import atomic_output
 
@@ -414,7 +420,7 @@ class McsquareEngine:
             # the vectorised builds of the wheel are Intel-compiled and refuse other CPUs
             # (an AMD EPYC with AVX2 among them): the generic build runs everywhere
             generic = self.install.root / "MCsquare_linux"
-            object.__setattr__(self.install, "binary", generic)
+            self.install = dataclasses.replace(self.install, binary=generic)
             self._identity = self.install.identity()
             done = subprocess.run([str(generic), "config.txt"], cwd=work, env=env,
                                   capture_output=True, text=True)

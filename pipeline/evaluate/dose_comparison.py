@@ -194,7 +194,7 @@ def gaussian_sigma(x, profile, window_sigmas: float = 3.0) -> float:
 
 def gamma_index(reference: np.ndarray, evaluated: np.ndarray, voxel_cm: float,
                 dose_percent: float, dta_cm: float, cutoff: float = 0.10,
-                max_gamma: float = 1.0, steps_per_dta: int = 5,
+                max_gamma: float = 1.0, steps_per_dta: int = 10,
                 mask: np.ndarray | None = None) -> np.ndarray:
     """Global 3-D gamma of ``evaluated`` against ``reference`` (same grid).
 

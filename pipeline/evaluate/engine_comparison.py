@@ -74,8 +74,9 @@ def spot_metrics(ipao: np.ndarray, mc: np.ndarray, frame: BeamFrame, rsp: np.nda
         row[f"r80_{what}_we_diff_mm"] = 10.0 * (np.interp(ri.r80_cm, depth, wepl)
                                                 - np.interp(rm.r80_cm, depth, wepl)) \
             if np.isfinite(ri.r80_cm) and np.isfinite(rm.r80_cm) else float("nan")
+        tag = "" if what == "idd" else "_cax"
+        row[f"double_peak{tag}_ipao"], row[f"double_peak{tag}_mc"] = ri.double_peak, rm.double_peak
         if what == "idd":
-            row["double_peak_ipao"], row["double_peak_mc"] = ri.double_peak, rm.double_peak
             row["r80_idd_mc_wepl_cm"] = float(np.interp(rm.r80_cm, depth, wepl)) \
                 if np.isfinite(rm.r80_cm) else float("nan")
     ki, km = int(np.argmax(idd["ipao"])), int(np.argmax(idd["mc"]))
@@ -154,16 +155,20 @@ def compare_spots(data, grid, angles, iso, sample, cts, rsps, ctv, beam_model, r
     return rows, examples, check
 
 
-def plan_metrics(ipao: np.ndarray, mc: np.ndarray, ctv: np.ndarray, voxel_cm: float) -> dict:
-    """CTV D98 / D50 / D2 / mean of both doses and their ratios (ipao over MC), the high-dose
+def plan_metrics(ipao: np.ndarray, mc: np.ndarray, ctv: np.ndarray, voxel_cm: float,
+                 target: bool = True) -> dict:
+    """CTV D98 / D50 / D2 / mean of both doses and their ratios (ipao over MC; nan without
+    ``target``: a plan in the water box does not reach the CTV it was made for), the high-dose
     ratio and gamma (all voxels above 10 % of MC's maximum, and those in the CTV)."""
     row: dict = {}
     vol = np.full(int(ctv.sum()), voxel_cm**3)
     di, dm = ipao[ctv], mc[ctv]
     for name, pct in (("d98", 98.0), ("d50", 50.0), ("d2", 2.0)):
         a, b = float(dose_at_volume(di, vol, pct)), float(dose_at_volume(dm, vol, pct))
+        if not target:
+            a = b = np.nan
         row.update({f"{name}_ipao_gy": a, f"{name}_mc_gy": b, f"{name}_ratio": a / b if b > 0 else np.nan})
-    a, b = mean_dose(di, vol), mean_dose(dm, vol)
+    a, b = (mean_dose(di, vol), mean_dose(dm, vol)) if target else (np.nan, np.nan)
     row.update(mean_ipao_gy=a, mean_mc_gy=b, mean_ratio=a / b if b > 0 else np.nan)
     high = mc >= HIGH_DOSE_FRACTION * mc.max()
     row["high_dose_ratio"] = float(ipao[high].sum() / mc[high].sum())
@@ -208,7 +213,8 @@ def compare_plan(data, grid, angles, iso, plan, cts, rsps, ctv, beam_model, rel_
             dm = run.dose.astype(np.float64)
             rows.append({"phantom": data.name, "plan": settings.plan, "medium": medium,
                          "field": f"{angle:g}", "spots": int(k.size), "mu": float(w[k].sum()),
-                         **plan_metrics(di, dm, ctv, h), "mc_primaries": run.primaries,
+                         **plan_metrics(di, dm, ctv, h, medium == "phantom"),
+                         "mc_primaries": run.primaries,
                          "mc_uncertainty_percent": run.uncertainty_percent,
                          "mc_seconds": run.seconds, "mc_seed": run.seed})
             tot_i += dose_i
@@ -216,7 +222,7 @@ def compare_plan(data, grid, angles, iso, plan, cts, rsps, ctv, beam_model, rel_
         ti = tot_i.reshape(grid.shape)
         rows.append({"phantom": data.name, "plan": settings.plan, "medium": medium,
                      "field": "sum", "spots": int(np.count_nonzero(w > 0)), "mu": float(w.sum()),
-                     **plan_metrics(ti, tot_m, ctv, h), "mc_primaries": -1,
+                     **plan_metrics(ti, tot_m, ctv, h, medium == "phantom"), "mc_primaries": -1,
                      "mc_uncertainty_percent": np.nan, "mc_seconds": np.nan, "mc_seed": -1})
         if medium == "phantom":
             depth_rows = [{"phantom": data.name, "plan": settings.plan, **r}
