@@ -28,7 +28,8 @@ def check_scheduler(address: str) -> str:
 def evaluate(
     spot_file: Path = typer.Argument(..., help="Spot-data file with plans (data/<phantom>.h5)."),
     methods: str = typer.Option("4dro,ipo,ipro,ipao", "--methods", "-m",
-                                help="Comma-separated methods: 4dro, ipo, ipro, ipao; or, alone, "
+                                help="Comma-separated methods: 4dro, ipo, ipro, ipao, imported (a "
+                                     "plan of ipao import --plan); or, alone, "
                                      "ipao-NAME: IPAO as the variant NAME of data/ablations.toml "
                                      "(e.g. ipao-field, the named field-horizon method)."),
     scenarios: int = typer.Option(None, "--scenarios", "-n",
@@ -62,6 +63,10 @@ def evaluate(
     ipao_timing: str = typer.Option("nominal", "--ipao-timing",
                                     help="With --timing uncertain: IPAO plans with the nominal model "
                                          "(nominal) or re-times from the true start of each layer (retime)."),
+    ipao_start: str = typer.Option("4dro", "--ipao-start",
+                                   help="Stored plan IPAO starts from: 4dro (the study) or, e.g., "
+                                        "imported (the plan ipao import --plan read); files get "
+                                        "-from-<plan> in their name."),
 ) -> None:
     """Replay the nominal and N sampled breathing scenarios for every plan, and run IPAO.
 
@@ -101,7 +106,8 @@ def evaluate(
     if out.exists() and not out.is_dir():
         raise IpaoError(f"{out}: --out must be a directory")
     motion, timing, ipao_timing = motion.strip().lower(), timing.strip().lower(), ipao_timing.strip().lower()
-    tag = (ablation or predictor) + model_suffix(motion, timing, ipao_timing)
+    start = "" if ablation is not None or ipao_start == "4dro" else f"-from-{ipao_start}"
+    tag = (ablation or predictor) + start + model_suffix(motion, timing, ipao_timing)
     for name in (f"scenarios_{tag}.csv", f"dvh_{tag}.h5", f"layers_{tag}.csv",
                  f"timings_{tag}.csv", f"cycles{model_suffix(motion)}.csv"):
         check_output_path(out / name, inputs=[spot_file, config, motion_trace])
@@ -113,7 +119,8 @@ def evaluate(
         summary = evaluate_file(spot_file, out, names, scenarios, predictor, config, executor,
                                 force=force, progress=not quiet, ipao_solver=solver, ipao_budget=budget,
                                 ablation=ablation, ablations_file=ablations, motion=motion,
-                                timing=timing, ipao_clock=ipao_timing, motion_trace=motion_trace)
+                                timing=timing, ipao_clock=ipao_timing, motion_trace=motion_trace,
+                                ipao_start=ipao_start)
     finally:
         executor.close()
     rate = scenarios_per_second(summary)

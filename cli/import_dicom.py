@@ -26,6 +26,11 @@ def import_dicom(
                              help="Directory for <name>.h5 (default: --data, else ./data)."),
     beam_model: Path = typer.Option(None, "--beam-model", help="Beam-model TOML (default: the packaged one)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Only the final report."),
+    plan: str = typer.Option(
+        None, "--plan",
+        help="An RT Ion Plan (PBS protons) on this 4DCT, or 'auto' for the one in the folder: "
+             "its spots become the file's (no spot grid of ipao's) and its MU the start plan "
+             "'imported' (ipao evaluate -m imported, --ipao-start imported)."),
 ) -> None:
     """Import a patient's 4DCT: check the DICOM, map the ROIs, register the reference phase to
     every phase, build the plan geometry and the 10 dose matrices, write <name>.h5 (layout:
@@ -44,5 +49,6 @@ def import_dicom(
     progress = None if quiet else (lambda line: typer.echo(line))
     # what was left out or chosen for the user is said even with --quiet
     _, report = run(dicom, patient, out, import_toml=config, calibration=calibration,
-                    beam_model=bm, progress=progress, warn=lambda line: typer.echo(f"note: {line}"))
+                    beam_model=bm, progress=progress, warn=lambda line: typer.echo(f"note: {line}"),
+                    rt_plan=plan)
     typer.echo(report.format_report(registration=quiet))  # else the log has printed it

@@ -169,29 +169,22 @@ def deliver(spot_file: str | Path, methods: tuple[str, ...], scenario: int = -1,
             config_file: str | Path | None = None, ipao_start: str = "4dro"):
     """``(context, {method: Delivery})``: each method delivered in ``scenario`` (-1: nominal)
     by the evaluate stage's code (fixed plans replayed, IPAO run from ``ipao_start``)."""
-    import dataclasses
-
-    from ..core.config import IpaoVariant, default_experiment_path, load_experiment_config
+    from ..core.config import default_experiment_path, load_experiment_config
     from ..evaluate.replay import replay
     from ..evaluate.runner import RunSpec, load_context
     from ..model.prediction import Predictor
-    from ..optimize.ipao import experiment_ipao_settings, run_ipao, variant_settings
+    from ..optimize.ipao import experiment_ipao_settings, run_ipao
 
     cfg_path = str(config_file) if config_file else str(default_experiment_path())
-    # IPAO from another stored plan: the study's controller with only its start plan changed
-    variant = None if ipao_start == "4dro" else dataclasses.replace(IpaoVariant(),
-                                                                    start_plan=ipao_start)
     seed = load_experiment_config(cfg_path).seeds.evaluation
     spec = RunSpec(str(spot_file), cfg_path, tuple(methods), "study", max(scenario + 1, 1), seed,
-                   variant=variant)
+                   start_plan=ipao_start)
     ctx = load_context(spec)
     scen = ctx.scenario(int(scenario))
     out = {}
     for m in methods:
         if m == "ipao":
             settings = experiment_ipao_settings(ctx.cfg, Predictor("study", ctx.data.mean_period_s))
-            if variant is not None:
-                settings = variant_settings(settings, variant, ctx.cfg, ctx.data.mean_period_s)
             out[m] = run_ipao(ctx.stack, ctx.data.spots, ctx.objset, ctx.plans[m], scen,
                               ctx.cfg.timing, settings, ctx.plan_spots[m])
         else:

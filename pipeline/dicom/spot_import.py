@@ -224,9 +224,12 @@ def import_dose_rows(patient: ImportedPatient) -> tuple[np.ndarray, dict[str, np
 
 def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str | Path,
                  import_toml: str | Path | None = None, calibration: str | Path | None = None,
-                 beam_model=None, progress=None, warn=None) -> tuple[Path, ImportReport]:
+                 beam_model=None, progress=None, warn=None,
+                 rt_plan: str | Path | None = None) -> tuple[Path, ImportReport]:
     """Read, check, register, plan and compute; write ``<out_dir>/<name>.h5`` (module
-    docstring). ``progress``: called with a line of text as the stages advance; ``warn``:
+    docstring). ``rt_plan``: an RT Ion Plan file (``"auto"``: the one in ``dicom_dir``) whose
+    spots become the file's and whose MU its start plan ``imported``
+    (:mod:`ipao.dicom.plan_import`), instead of ipao's spot grid. ``progress``: called with a line of text as the stages advance; ``warn``:
     called with each line about input left out or chosen for the user (degenerate contours,
     phase-less series, phantom-only keys, range shifters; default: ``progress``)."""
     from ..core.atomic import check_output_path
@@ -239,6 +242,7 @@ def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str |
     from ..dose.plan_geometry import target_mask as plan_target
     from .anatomy import prepare_imported_patient, register_imported_patient
     from .hu_calibration import load_calibration
+    from .plan_import import find_ion_plan, plan_geometry, read_import_plan, store_imported_plan
     from .read import read_4dct
 
     say = progress or (lambda _line: None)
@@ -259,8 +263,17 @@ def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str |
     # the plan's depths against the machine on the target known now (the structure set's ITV,
     # else the CTV), before minutes of registration
     pc = settings.plan
-    pre = field_depths(patient, pc, patient.rsps, plan_target(patient, pc.target_margin_cm))
-    for f, (angle, depths) in enumerate(zip(pc.gantry_deg, pre, strict=True)):
+    ion, plan_path = None, None
+    if rt_plan is not None:
+        plan_path = find_ion_plan(dicom_dir, None if str(rt_plan) == "auto" else rt_plan)
+        ion = read_import_plan(plan_path, ct, bm)
+        pending += ion.notes + [f"plan: {plan_path} ('{ion.label}'): {ion.n_spots} spots, "
+                                f"{ion.mu.sum():.2f} MU, fields "
+                                f"{[float(g) for g in ion.gantry_deg]} deg"]
+    pre = [] if ion is not None else field_depths(patient, pc, patient.rsps,
+                                                  plan_target(patient, pc.target_margin_cm))
+    for f, (angle, depths) in enumerate(zip(pc.gantry_deg if ion is None else (), pre,
+                                            strict=True)):
         if field_range_shifter(str(patient_toml), f, angle, depths, pc, bm, auto=True) > 0:
             if pc.range_shifter_of(f) == 0:
                 pending.append(f"field {f} (gantry {angle:g}): the target reaches "
@@ -274,10 +287,11 @@ def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str |
                               progress=lambda q: say(f"  registration {q.line()}"))
     t_reg = time.perf_counter()
     rsp = patient.rsps
-    plan = build_plan_geometry(patient, pc, rsp_phases=rsp, beam_model=bm,
-                               auto_range_shifter=True)
+    plan = (plan_geometry(ion, pc, bm) if ion is not None else
+            build_plan_geometry(patient, pc, rsp_phases=rsp, beam_model=bm,
+                                auto_range_shifter=True))
     e_lo = bm.energy_range_mev[0]
-    for f, wet in enumerate(plan.range_shifter_wet_cm):
+    for f, wet in enumerate(plan.range_shifter_wet_cm if ion is None else ()):
         if wet > 0 and pc.range_shifter_of(f) == 0:
             depth = float(plan.depth_cm[plan.field == f].min())
             note(f"field {f} (gantry {plan.gantry_deg[f]:g}): shallowest layer at {depth:.2f} cm "
@@ -312,7 +326,7 @@ def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str |
             "hu_calibration": cal.name, "hu_calibration_source": cal.source,
             "beam_model": str(bm.name), "rel_cutoff": float(DEFAULT_REL_CUTOFF),
             "range_shifter_wet_cm": ",".join(f"{w:g}" for w in plan.range_shifter_wet_cm),
-            "range_shifter_distance_cm": float(pc.range_shifter_distance_cm),
+            "range_shifter_distance_cm": float(plan.config.range_shifter_distance_cm),
             "isocentre_cm": ",".join(f"{v:.6f}" for v in plan.isocentre_cm),
             "dicom_study_uid": ct.series[0].study_uid,
             "dicom_frame_of_reference_uid": ct.series[0].frame_uid,
@@ -324,6 +338,9 @@ def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str |
             "roi_names": ";".join(f"{k}={v}" for k, v in mapped.items())}
     if ct.notes:
         prov["dicom_left_out"] = "; ".join(ct.notes)
+    if ion is not None:
+        prov.update(spots_from="RT Ion Plan", rt_plan_file=str(plan_path),
+                    rt_plan_sop_uid=ion.sop_uid, rt_plan_label=ion.label)
     for s in ct.series:
         prov[f"dicom_phase_{s.phase:02d}_series_uid"] = s.series_uid
         prov[f"dicom_phase_{s.phase:02d}_sha256"] = s.sha256
@@ -361,6 +378,8 @@ def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str |
             yield mat
 
     path = write_spot_data(out, data, phases=phases())
+    if ion is not None:
+        store_imported_plan(path, ion, plan_path)
     report.path = Path(path)
     report.patient = patient
     report.file_bytes = Path(path).stat().st_size

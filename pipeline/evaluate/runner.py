@@ -72,6 +72,9 @@ from .metrics import dvh, dvh_grid, metric_columns, scenario_metrics
 log = logging.getLogger("ipao")
 
 METHODS = ("4dro", "ipo", "ipro", "ipao")
+#: Stored plans evaluate replays beside the methods when asked (``-m imported``) and IPAO may
+#: start from (``--ipao-start``): a planning system's plan read by ``ipao import --plan``.
+EXTRA_PLANS = ("imported",)
 #: Per re-optimization point columns of layers_<run>.csv (see ipao.optimize.ipao.run_ipao).
 LAYER_COLUMNS = ("layer", "objective", "iterations", "predicted_correct", "signal_correct",
                  "weight_change", "phase_off_1", "phase_off_2", "phase_off_3plus", "wrong_half")
@@ -101,15 +104,19 @@ class RunSpec:
     ipao_clock: str = "nominal"          # IPAO's timing under uncertain timing (CLOCKS)
     motion_trace: str = ""               # recorded motion: the CSV trace
     motion_cm: float = 0.0               # irregular motion: cm of motion at amplitude 1
+    start_plan: str = "4dro"             # IPAO's start plan without a variant (--ipao-start)
 
     @property
     def run_tag(self) -> str:
-        return (self.tag or self.predictor) + model_suffix(self.motion, self.timing, self.ipao_clock)
+        start = "" if self.variant is not None or self.start_plan == "4dro" \
+            else f"-from-{self.start_plan}"
+        return ((self.tag or self.predictor) + start
+                + model_suffix(self.motion, self.timing, self.ipao_clock))
 
     @property
     def ipao_start(self) -> str:
         """The stored plan IPAO starts from."""
-        return self.variant.start_plan if self.variant is not None else "4dro"
+        return self.variant.start_plan if self.variant is not None else self.start_plan
 
 
 def model_suffix(motion: str = "study", timing: str = "nominal", ipao_clock: str = "nominal") -> str:
@@ -196,7 +203,8 @@ def load_context(spec: RunSpec) -> WorkerContext:
     # the signal length depends on every stored plan, not on the methods asked for, so that
     # every run on this file draws the very same scenarios
     stored = [(p.weights, p.spots) for p in (read_plan(spec.spot_file, m, data.n_spots)
-                                             for m in list_plans(spec.spot_file) if m in METHODS)]
+                                             for m in list_plans(spec.spot_file)
+                                             if m in METHODS + EXTRA_PLANS)]
     cover = scenario_cover_ms(data.spots, stored, cfg.timing)
     sampler = CycleSampler(data.mean_period_s, data.sd_period_s, cfg.breathing, spec.seed, data.name)
     ctx = WorkerContext(cfg, data, stack, plans, plan_spots, cover, sampler,
@@ -489,13 +497,15 @@ def evaluate_file(spot_file: str | Path, out_dir: str | Path, methods: tuple[str
                   ipao_budget: str = "study", ablation: str | None = None,
                   ablations_file: str | Path | None = None, motion: str = "study",
                   timing: str = "nominal", ipao_clock: str = "nominal",
-                  motion_trace: str | Path | None = None) -> dict:
+                  motion_trace: str | Path | None = None, ipao_start: str = "4dro") -> dict:
     """Evaluate ``methods`` on the nominal and ``n_scenarios`` sampled scenarios.
 
     With ``ablation`` (a name in ``ablations_file``, default data/ablations.toml) only IPAO
     runs, with that variant of the controller, and the files are named after the ablation.
     ``motion``, ``timing``, ``ipao_clock`` and ``motion_trace``: the models beyond the study
-    (docs/method.md §3.7, §5.1); the defaults are the study's.
+    (docs/method.md §3.7, §5.1); the defaults are the study's. ``ipao_start``: the stored
+    plan IPAO starts from (``4dro``, or e.g. ``imported``: a planning system's plan); the
+    files of a start other than 4DRO carry ``-from-<plan>`` in their name.
 
     Returns a summary dict (files written, scenarios per second, ...). Raises
     :class:`IpaoError` for bad options, a missing plan, or an existing run with other settings
@@ -506,9 +516,12 @@ def evaluate_file(spot_file: str | Path, out_dir: str | Path, methods: tuple[str
     methods = tuple(dict.fromkeys(methods))  # -m 4dro,4dro: every row once
     methods, ablation = named_ipao_method(methods, ablation)
     config_file = str(config_file) if config_file else str(default_experiment_path())
-    unknown = [m for m in methods if m not in METHODS]
+    unknown = [m for m in methods if m not in METHODS + EXTRA_PLANS]
     if unknown or not methods:
-        raise IpaoError(f"unknown method(s) {', '.join(unknown) or '(none)'}; known: {', '.join(METHODS)}")
+        raise IpaoError(f"unknown method(s) {', '.join(unknown) or '(none)'}; known: "
+                        f"{', '.join(METHODS + EXTRA_PLANS)}")
+    if ipao_start != "4dro" and ablation is not None:
+        raise IpaoError("--ipao-start and --ablation both choose IPAO's start plan: give one")
     if predictor not in PREDICTORS:
         raise IpaoError(f"unknown predictor '{predictor}' (known: {', '.join(PREDICTORS)})")
     variant = None
@@ -530,7 +543,7 @@ def evaluate_file(spot_file: str | Path, out_dir: str | Path, methods: tuple[str
     spec = RunSpec(spot_file, config_file, tuple(methods), predictor, n_scenarios,
                    cfg.seeds.evaluation, ipao_solver, ipao_budget, variant, ablation or "",
                    motion, timing, ipao_clock, str(motion_trace or ""),
-                   float(beyond.get("motion", {}).get("motion_cm", 0.0)))
+                   float(beyond.get("motion", {}).get("motion_cm", 0.0)), str(ipao_start))
     digests = _plan_digest(spot_file, methods, meta.n_spots, cfg.min_spot_weight_mu, spec.ipao_start)
     _check_signal_length(spot_file, meta, cfg)
     out_dir = Path(out_dir)
@@ -543,6 +556,8 @@ def evaluate_file(spot_file: str | Path, out_dir: str | Path, methods: tuple[str
     if variant is not None:
         manifest["ablation"] = {"name": ablation, **dataclasses.asdict(variant)}
     manifest.update(beyond)  # nothing for the study's models: their manifest is unchanged
+    if spec.start_plan != "4dro":
+        manifest["ipao_start"] = spec.start_plan
     man_path = parts / "manifest.json"
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
