@@ -57,9 +57,10 @@ def _sigma_at_peak(dose, frame: BeamFrame, slab: int) -> float:
 
 
 def spot_metrics(ipao: np.ndarray, mc: np.ndarray, frame: BeamFrame, rsp: np.ndarray,
-                 ctv: np.ndarray) -> tuple[dict, dict]:
+                 ctv: np.ndarray | None) -> tuple[dict, dict]:
     """Per-spot figures of ipao's dose against MC's (both Gy/MU on the grid), and the curves
-    for the figure (``depth_cm``, ``idd_*``, ``lateral_*`` at MC's peak slab)."""
+    for the figure (``depth_cm``, ``idd_*``, ``lateral_*`` at MC's peak slab); the CTV integral
+    is nan without ``ctv`` (the water box)."""
     h = float(frame.grid.voxel_size_cm)
     depth = frame.slab_depths()
     wepl = _axis_wepl(rsp, frame)
@@ -91,7 +92,8 @@ def spot_metrics(ipao: np.ndarray, mc: np.ndarray, frame: BeamFrame, rsp: np.nda
         g = gamma_index(mc, ipao, h, pct, mm / 10.0)
         row[f"gamma_{pct:g}_{mm:g}"] = float(100.0 * np.mean(g <= 1.0)) if g.size else np.nan
     v = h**3
-    ci, cm = float(ipao[ctv].sum() * v), float(mc[ctv].sum() * v)
+    ci, cm = (float(ipao[ctv].sum() * v), float(mc[ctv].sum() * v)) if ctv is not None \
+        else (np.nan, np.nan)
     row.update(ctv_integral_ipao=ci, ctv_integral_mc=cm,
                ctv_integral_ratio=ci / cm if cm > 0 else float("nan"))
     u, pu_i, _, _ = lateral_profiles(ipao, frame, km)
@@ -136,7 +138,7 @@ def compare_spots(data, grid, angles, iso, sample, cts, rsps, ctv, beam_model, r
                 frame = BeamFrame.of(grid, float(angles[f]), iso, float(sp_.y_cm[stop.spot]),
                                      float(sp_.z_cm[stop.spot]))
                 metrics, curves = spot_metrics(ipao, run.dose.astype(np.float64), frame,
-                                               rsps[medium], ctv)
+                                               rsps[medium], ctv if medium == "phantom" else None)
                 rows.append({"phantom": data.name, "medium": medium, "spot": stop.spot,
                              "field_deg": float(angles[f]), "class": stop.klass,
                              "energy_mev": float(sp_.energy_mev[stop.spot]),
