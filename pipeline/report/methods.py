@@ -13,12 +13,19 @@ ablation figure and the method figures agree.
 
 from __future__ import annotations
 
-METHOD_ORDER = ["4dro", "ipo", "ipro", "ipao", "ipao-field", "ipao-oracle", "ipao-adaptive-period"]
+METHOD_ORDER = ["4dro", "ipo", "ipro", "ipao", "ipao-field", "ipao-oracle", "ipao-adaptive-period",
+                "imported", "ipao-from-imported"]
+#: Rows a results file may hold besides the study's four methods: a planning system's plan
+#: (``ipao import --plan``, evaluated with ``-m imported``).
+STORED_PLAN_METHODS = ["imported"]
 LABELS = {"4dro": "4DRO", "ipo": "IPO", "ipro": "IPRO", "ipao": "IPAO",
           "ipao-field": "IPAO-field (rest of the field as horizon)",
-          "ipao-oracle": "IPAO (oracle)", "ipao-adaptive-period": "IPAO (adaptive period)"}
+          "ipao-oracle": "IPAO (oracle)", "ipao-adaptive-period": "IPAO (adaptive period)",
+          "imported": "imported plan (planning system)",
+          "ipao-from-imported": "IPAO from the imported plan"}
 COLORS = {"4dro": "#4c72b0", "ipo": "#dd8452", "ipro": "#55a868", "ipao": "#c44e52",
-          "ipao-field": "#da8bc3", "ipao-oracle": "#8172b3", "ipao-adaptive-period": "#937860"}
+          "ipao-field": "#da8bc3", "ipao-oracle": "#8172b3", "ipao-adaptive-period": "#937860",
+          "imported": "#8c8c8c", "ipao-from-imported": "#e377c2"}
 
 AXIS_ORDER = ["study", "predictor", "horizon", "start plan", "rest-dose model", "timing",
               "layer problem", "data", "other"]
@@ -35,7 +42,10 @@ AXIS_COLORS = {"study": COLORS["ipao"], "predictor": COLORS["ipao-oracle"],
 
 
 def method_label(method: str, predictor: str) -> str:
-    """Row label: IPAO runs with a non-study predictor get the predictor appended."""
+    """Row label: IPAO runs with a non-study predictor get the predictor appended; IPAO
+    started from another stored plan (run tag ``study-from-<plan>``) is ``ipao-from-<plan>``."""
+    if method == "ipao" and predictor.startswith("study-from-"):
+        return "ipao-from-" + predictor[len("study-from-"):]
     if method == "ipao" and predictor and predictor != "study":
         return f"ipao-{predictor}"
     return method

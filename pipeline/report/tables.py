@@ -17,7 +17,7 @@ from ..core.atomic import write_frame_atomic
 from ..core.config import MAX_SCENARIOS
 from ..core.errors import IpaoError
 from ..evaluate.metrics import metric_columns
-from .methods import METHOD_ORDER, method_label
+from .methods import METHOD_ORDER, STORED_PLAN_METHODS, method_label
 
 PERCENTILES = (5, 25, 50, 75, 95)
 BOOTSTRAP_SEED = 20240503
@@ -40,7 +40,7 @@ def load_results(results_dir: str | Path) -> pd.DataFrame:
         # doses (Gy) and times (s) are >= 0; far above MAX_RESULT_VALUE a percentage overflows
         _check_numbers(df, f, [*metric_columns(), "delivery_time_s"], lo=0.0, hi=MAX_RESULT_VALUE)
         _check_scenarios(df, f)
-        bad = sorted(set(df["method"].astype(str)) - set(METHOD_ORDER[:4]))
+        bad = sorted(set(df["method"].astype(str)) - set(METHOD_ORDER[:4]) - set(STORED_PLAN_METHODS))
         if bad:
             raise IpaoError(f"{f}: unknown method(s) {', '.join(repr(b)[:20] for b in bad[:3])} "
                             f"in column 'method'")
