@@ -1,4 +1,4 @@
-"""Deformable registration of the reference phase to every phase (SimpleITK demons).
+"""Deformable registration of the reference phase to every phase (SimpleITK demons, or B-spline).
 
 The dose engine needs, per phase ``s``, the *pull map*: where the tissue of each reference-
 phase voxel sits in phase ``s``. A registration with the reference phase as the fixed image
@@ -19,6 +19,16 @@ diaphragm drive the registration instead. The defaults were chosen on the tiny p
 export (tests/test_dicom.py: mean error 0.8 mm, 95th percentile 1.2 mm inside the ITV at the
 largest motion, 4 mm voxels); with ``smoothing_mm = 4`` and no update smoothing the tumour's
 motion was underestimated by ~20 %.
+
+Sliding lungs (``sliding_lungs = true``, :func:`lung_region`, :func:`_sliding`): the lung
+slides along the chest wall and the mediastinum, which one smooth field cannot follow: the
+fluid smoothing drags the chest wall along with the lung. With the option the inside of the
+lungs (tumour included) and the outside are registered apart, each image seeing the other side
+as a constant (soft tissue at the window's top for the lungs' registration, lung at its bottom
+for the rest), and the two fields are joined at the reference phase's lung boundary; twice
+the time. The lungs are found in each phase's CT (below ``lung_threshold_hu``, not the air
+around the body, holes filled slice by slice), not taken from the contours, which exist on
+the reference phase only.
 
 Clinical grids (:func:`registration_domain`). A grid above ``max_voxels`` (1 million) is
 cropped to the body's bounding box + ``crop_margin_mm``, and if the box is still larger the
