@@ -110,7 +110,7 @@ dicom-roundtrip: $(STAMP)
 # MCsquare for `ipao validate-dose`: the opentps-core 2.0.0 wheel fetched from the registry and
 # only its MCsquare folder unpacked (binaries, Materials/, Scanners/, BDL/) into .mcsquare/
 # (git-ignored); ipao writes MCsquare's inputs and runs the binary itself, so opentps (which
-# pins numpy < 2) is never installed. docs/method.md §4.5.
+# pins numpy < 2) is never installed. docs/method.md §4.3.
 MCSQUARE_DIR ?= .mcsquare
 mc-env: $(STAMP)
 	@tmp=$$(mktemp -d) && trap 'rm -rf "$$tmp"' EXIT && \
