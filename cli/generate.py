@@ -210,10 +210,17 @@ def _generate_mc(phantom, out, spots_from, plan, primaries, batch_spots, threads
     if scheduler:
         from ipao.evaluate.dask_executor import DaskExecutor
         executor = DaskExecutor(scheduler=scheduler)
+    import signal
+
+    def _stop(signum, frame):  # a kill ends MCsquare and cleans its scratch; units done stay
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, _stop)
     try:
         report = generate_mc_spot_data(s, target, load_calibration(), beam_model=bm,
                                        executor=executor)
     finally:
+        signal.signal(signal.SIGTERM, previous)
         if executor is not None:
             executor.close()
     typer.echo("\n".join(report.lines))

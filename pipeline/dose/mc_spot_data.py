@@ -351,6 +351,7 @@ def _provenance(s: McSettings, install, src: Path, plan, keep, meta, report: McR
             "mc_seed_rule": "unit_seed(seed, phase, field, batch, kind) = 1 + (seed*1000003 + "
                             "7919*(((phase*16+field)*4096+batch)*4+kind)) mod 2147483645",
             "mc_threads": int(s.threads), "mc_batch_spots": int(s.batch_spots),
+            "mc_executor": f"dask {s.scheduler}" if s.scheduler else "local, one unit at a time",
             "mc_scanner": "stopping power matched per band (ipao validate-dose, docs/method.md "
                           "§4.3)",
             "mc_pullback": "trilinear at Phantom.pull_points(s, reference-phase centres)",
