@@ -471,3 +471,88 @@ def test_export_plan_refuses_in_one_line(tiny_planned, tmp_path):
         lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
         assert len(lines) == 1 and lines[0].startswith("error:") and words in lines[0], r.stderr
     assert not (tmp_path / "o").exists()
+
+
+# ---- ipao import --plan ----------------------------------------------------------------------
+
+FAST_IMPORT = """
+[registration]
+inverse_consistency = false
+iterations = [20, 10, 5]
+"""
+
+
+def _ct_with(tmp_path, ct, *plans):
+    import shutil
+
+    d = tmp_path / "dicom"
+    shutil.copytree(ct, d)
+    for i, p in enumerate(plans):
+        shutil.copyfile(p, d / f"RP_{i}.dcm")
+    return d
+
+
+def test_import_refuses_a_plan_on_another_frame_before_registering(tiny_exported, tmp_path):
+    from ipao.core.config import load_phantom_config
+    from ipao.dicom.spot_import import import_dicom
+
+    _, ct, plans, _ = tiny_exported
+    bad = tmp_path / "other.dcm"
+    bm = load_default_beam_model()
+    hand_plan(fwhm=_fwhm(bm, 100.0)).save_as(bad, enforce_file_format=True)
+    d = _ct_with(tmp_path, ct)
+    said = []
+    with pytest.raises(IpaoError, match="Frame of Reference .* is not the 4DCT's"):
+        import_dicom(d, load_phantom_config("tiny").source, tmp_path / "out", rt_plan=bad,
+                     progress=said.append)
+    assert not any("registering" in s for s in said)
+    assert not (tmp_path / "out" / "tiny.h5").exists()
+    two = _ct_with(tmp_path / "two", ct, plans / "RP_4dro.dcm", plans / "RP_ipo.dcm")
+    with pytest.raises(IpaoError, match="holds 2 RT Ion Plans"):
+        import_dicom(two, load_phantom_config("tiny").source, tmp_path / "out", rt_plan="auto")
+
+
+@pytest.mark.slow
+def test_import_a_plan_then_evaluate_and_start_ipao_from_it(tiny_exported, tmp_path):
+    """export-plan's 4DRO plan put in the 4DCT folder, imported with --plan auto: the file's
+    spots are the plan's, its MU the 'imported' start plan, the reference phase's dose that
+    of the generated file within 1 % of its maximum (the CT's 1-HU quantisation), and
+    evaluate replays it and starts IPAO from it."""
+    from ipao.core.config import load_phantom_config
+    from ipao.core.store import list_plans, read_plan, read_spot_data
+    from ipao.dicom.spot_import import import_dicom
+    from ipao.evaluate.runner import evaluate_file
+
+    spot_file, ct, plans, _ = tiny_exported
+    d = _ct_with(tmp_path, ct, plans / "RP_4dro.dcm")
+    cfg = tmp_path / "import.toml"
+    cfg.write_text(FAST_IMPORT)
+    said = []
+    path, report = import_dicom(d, load_phantom_config("tiny").source, tmp_path / "out",
+                                import_toml=cfg, rt_plan="auto", progress=said.append)
+    assert any("RP_0.dcm" in s and "100 spots" in s for s in said) or report.n_spots > 0
+    gen = read_spot_data(spot_file)
+    imp = read_spot_data(path)
+    w = read_plan(spot_file, "4dro").weights
+    idx = np.flatnonzero(w > 0)
+    assert list_plans(path) == ["imported"]
+    p = read_plan(path, "imported")
+    assert imp.n_spots == idx.size and p.spots is None
+    for k in ("field", "layer", "energy_mev", "y_cm", "z_cm"):
+        a, b = getattr(imp.spots, k), getattr(gen.spots, k)[idx]
+        if k == "layer":
+            b = np.unique(b, return_inverse=True)[1]
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(p.weights, w[idx], rtol=2e-7)
+
+    def full(data, mat, x):
+        out = np.zeros(int(np.prod(data.grid_shape)))
+        out[data.voxel_index] = mat @ x
+        return out
+
+    ref_imp = full(imp, imp.dose_influence[0], p.weights)
+    ref_gen = full(gen, gen.dose_influence[0][:, idx], w[idx])
+    assert np.max(np.abs(ref_imp - ref_gen)) <= 0.01 * ref_gen.max()
+    summary = evaluate_file(path, tmp_path / "res", ("imported", "ipao"), 2, progress=False,
+                            ipao_start="imported")
+    assert any("from-imported" in str(f) for f in summary["files"])

@@ -7,7 +7,8 @@ images by series, tells each series' breathing phase from its Series Description
 builds one HU volume per phase on ipao's axes. It refuses, with one line naming the series or
 file, anything it cannot read unambiguously:
 
-* a modality other than CT and RTSTRUCT; none or several structure sets;
+* a modality other than CT and RTSTRUCT (RTPLAN and RTDOSE files are passed over: `ipao import
+  --plan` reads a plan, :mod:`ipao.dicom.plan_import`); none or several structure sets;
 * a missing or duplicate phase, a series without a phase while fewer than 10 phases are found
   (once the 10 phase series are there, series without a phase, such as the average CT or the
   MIP that clinical 4DCT exports carry, are left out and named in :attr:`FourDct.notes`; a
@@ -186,6 +187,8 @@ def read_4dct(directory: str | Path, phase_map: dict[str, int] | None = None) ->
             ct.setdefault(str(_get(ds, "SeriesInstanceUID", str(path))), []).append((path, ds))
         elif modality == "RTSTRUCT":
             rtstructs.append((path, ds))
+        elif modality in ("RTPLAN", "RTDOSE"):
+            continue  # plans and doses beside the CT: ipao import --plan reads a plan
         else:
             raise IpaoError(f"{path}: modality '{modality or 'none'}' (series "
                             f"'{getattr(ds, 'SeriesDescription', '')}'); the import reads CT "
