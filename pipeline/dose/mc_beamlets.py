@@ -25,9 +25,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -346,24 +343,11 @@ def run_unit(job: UnitJob, key: str | None = None) -> dict:
         return {**hit[1], "cached": True}
     eng, ct, files = _mc_engine(job)
     try:
-        ct_dir = eng._ct_dir(ct)
-        work = Path(tempfile.mkdtemp(prefix="beamlets", dir=eng._scratch))
-        for name, text in files.items():
-            if name == "config.txt":
-                text = text.replace("CT.mhd", f"../{ct_dir.name}/CT.mhd")
-            (work / name).write_text(text)
-        (work / "Outputs").mkdir()
-        env = dict(os.environ, MCsquare_Materials_Dir=str(eng.install.materials_dir))
-        t0 = time.perf_counter()
-        done = eng._execute(work, env)
-        seconds = time.perf_counter() - t0
-        header = work / "Outputs" / "Sparse_Dose.txt"
-        if done.returncode != 0 or not header.is_file():
-            tail = [ln.strip() for ln in (done.stdout + done.stderr).splitlines() if ln.strip()]
-            raise McsquareFailed(f"MCsquare ({eng.install.binary.name}) failed on unit phase "
-                                 f"{job.unit.phase} field {job.unit.field} batch {job.unit.batch} "
-                                 f"(exit {done.returncode}): {tail[-1] if tail else 'no output'}")
-        raw, head = read_sparse_beamlets(header)
+        with eng.run_in_scratch(ct, files, "Sparse_Dose.txt") as (_, seconds, outputs):
+            raw, head = read_sparse_beamlets(outputs / "Sparse_Dose.txt")
+    except McsquareFailed as exc:
+        raise McsquareFailed(f"unit phase {job.unit.phase} field {job.unit.field} batch "
+                             f"{job.unit.batch}: {exc}") from None
     finally:
         eng.close()
     if head["n_spots"] != len(job.energy_mev) or tuple(head["shape"]) != tuple(job.grid.shape):

@@ -23,6 +23,7 @@ Units: cm and MeV at this module's interface, mm inside MCsquare's files.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -380,8 +381,13 @@ class McsquareEngine:
             self._ct_dirs[d] = out
         return self._ct_dirs[d]
 
-    def _run_binary(self, ct: McsquareCT, fields: list[McField], files: dict[str, str],
-                    key: str, seed: int) -> McRun:
+    @contextlib.contextmanager
+    def run_in_scratch(self, ct: McsquareCT, files: dict[str, str], output: str):
+        """Run MCsquare on the input files ``files`` (by name, as :meth:`inputs` gives them;
+        ``config.txt``'s CT pointed at ``ct``'s shared copy) in a fresh scratch directory,
+        which is removed afterwards. Yields ``(completed process, seconds, Outputs dir)``;
+        :class:`McsquareFailed` (one line, MCsquare's last) unless it exited 0 and wrote
+        ``Outputs/<output>``."""
         ct_dir = self._ct_dir(ct)
         work = Path(tempfile.mkdtemp(prefix="run", dir=self._scratch))
         try:
@@ -394,14 +400,18 @@ class McsquareEngine:
             t0 = time.perf_counter()
             done = self._execute(work, env)
             seconds = time.perf_counter() - t0
-            dose_file = work / "Outputs" / "Dose.mhd"
-            if done.returncode != 0 or not dose_file.is_file():
+            if done.returncode != 0 or not (work / "Outputs" / output).is_file():
                 tail = [ln.strip() for ln in (done.stdout + done.stderr).splitlines() if ln.strip()]
                 raise McsquareFailed(f"MCsquare ({self.install.binary.name}) failed with exit "
                                      f"status {done.returncode}: {tail[-1] if tail else 'no output'}")
-            per_primary = from_mcsquare(read_mhd(dose_file)).astype(np.float64)
+            yield done, seconds, work / "Outputs"
         finally:
             shutil.rmtree(work, ignore_errors=True)
+
+    def _run_binary(self, ct: McsquareCT, fields: list[McField], files: dict[str, str],
+                    key: str, seed: int) -> McRun:
+        with self.run_in_scratch(ct, files, "Dose.mhd") as (done, seconds, outputs):
+            per_primary = from_mcsquare(read_mhd(outputs / "Dose.mhd")).astype(np.float64)
         protons = sum(float(np.sum(np.asarray(f.mu, float)
                                    * self.beam_model.protons_per_mu_at(np.asarray(f.energy_mev))))
                       for f in fields)
