@@ -35,9 +35,10 @@ def generate(
              "SD (0-1; integral scale anatomy.lung_texture_length_cm, default 0.6 cm), a data "
              "ablation on Bragg-peak spread in lung; writes <phantom>-t<SD>.h5."),
     engine: str = typer.Option(
-        "pencil-v1", "--engine",
-        help="Dose engine: pencil-v1 (default, the published results), pencil-v2 (geometric "
-             "Fermi-Eyges spread by material, voxel-mean dose) or pencil-v2-sub (v2 with 3x3 "
+        None, "--engine",
+        help="Dose engine: pencil-v2 (default, the published results: geometric Fermi-Eyges "
+             "spread by material, voxel-mean dose), pencil-v1 (the engine of results/engine-v1/: "
+             "water's spread at each point's WEPL, point dose), pencil-v2-sub (v2 with 3x3 "
              "sub-beams, for measurement), mcsquare (Monte Carlo beamlets of the spots of a "
              "plan of --spots-from); docs/method.md §4.2; a non-default engine writes "
              "<phantom>-<engine>.h5."),
@@ -108,7 +109,7 @@ def generate(
             raise IpaoError("--extend needs --extra-amplitudes")
         if lung_texture is not None:
             raise IpaoError("--extend adds phases to an existing file; --lung-texture cannot change it")
-        if engine != "pencil-v1":
+        if engine is not None:
             raise IpaoError("--extend uses the file's own dose engine; --engine cannot change it")
         bm = None
         if beam_model is not None:

@@ -17,6 +17,9 @@ from ipao.dose import (
 from ipao.dose.influence import DEFAULT_REL_CUTOFF
 from ipao.model.geometry import Grid, beam_lateral_axes
 
+#: These tests check pencil-v1's point model against its closed form (v2 is tests/test_engine_v2.py).
+V1 = "pencil-v1"
+
 
 @pytest.fixture(scope="module")
 def bm():
@@ -58,7 +61,8 @@ def test_matches_direct_evaluation_without_cutoff(bm, box, gantry):
     pts = grid.centres()
     iso = np.array([0.1, -0.4, 0.2])
     sy, sz, se = _spots()
-    d = field_dose_influence(rsp, grid, gantry, iso, sy, sz, se, pts, bm, rel_cutoff=0.0)
+    d = field_dose_influence(rsp, grid, gantry, iso, sy, sz, se, pts, bm, rel_cutoff=0.0,
+                             engine=V1)
     assert isinstance(d, sp.csc_array) and d.dtype == np.float32
     assert d.shape == (len(pts), len(sy))
     # water box: the WEPL is the geometric depth below the entrance face
@@ -79,8 +83,9 @@ def test_cutoff_keeps_integral_dose(bm, box):
     grid, rsp = box
     pts = grid.centres()
     sy, sz, se = _spots()
-    full = field_dose_influence(rsp, grid, 0.0, [0, 0, 0], sy, sz, se, pts, bm, rel_cutoff=0.0)
-    cut = field_dose_influence(rsp, grid, 0.0, [0, 0, 0], sy, sz, se, pts, bm)
+    full = field_dose_influence(rsp, grid, 0.0, [0, 0, 0], sy, sz, se, pts, bm, rel_cutoff=0.0,
+                                engine=V1)
+    cut = field_dose_influence(rsp, grid, 0.0, [0, 0, 0], sy, sz, se, pts, bm, engine=V1)
     kept = cut.sum(axis=0) / full.sum(axis=0)
     assert np.all(kept >= 0.999), kept.min()
     assert cut.nnz < full.nnz
@@ -100,11 +105,11 @@ def test_precomputed_wepl_and_spot_position(bm):
     pts = grid.centres()
     gantry = 90.0
     d1, wepl = field_dose_influence(
-        rsp, grid, gantry, [0, 0, 0], [1.2], [-0.6], [100.0], pts, bm, return_wepl=True
+        rsp, grid, gantry, [0, 0, 0], [1.2], [-0.6], [100.0], pts, bm, return_wepl=True, engine=V1
     )
     assert np.allclose(wepl, wepl_at_points(rsp, grid, gantry, pts))
     d2 = field_dose_influence(
-        None, None, gantry, [0, 0, 0], [1.2], [-0.6], [100.0], pts, bm, wepl_cm=wepl
+        None, None, gantry, [0, 0, 0], [1.2], [-0.6], [100.0], pts, bm, wepl_cm=wepl, engine=V1
     )
     assert (d1 != d2).nnz == 0
     # the dose centroid lies on the spot axis iso + y u + z w (u = (0, -1, 0) at 90°)

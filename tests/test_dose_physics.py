@@ -118,7 +118,8 @@ def test_gaussian_spot_integrates_to_idd(bm, depth_frac):
     pts = np.stack([xx.ravel(), np.zeros(xx.size), zz.ravel()], axis=1)
     wepl = np.full(len(pts), depth)
     d = field_dose_influence(
-        None, grid, 0.0, [0.0, 0.0, 0.0], [0.3], [-0.2], [energy], pts, bm, wepl_cm=wepl
+        None, grid, 0.0, [0.0, 0.0, 0.0], [0.3], [-0.2], [energy], pts, bm, wepl_cm=wepl,
+        engine="pencil-v1",  # the WEPL is given: v1's model, whose formula this checks
     )
     integral = d.sum() * h * h / bm.protons_per_mu_at(energy)  # Gy cm² per proton
     assert integral == pytest.approx(float(t.idd_at(depth)), rel=0.01)

@@ -97,7 +97,7 @@ def test_geometric_spread_equals_v1_in_water(bm, gantry, tol):
     rsp = np.ones(shape, np.float32)
     pts = grid.centres(np.arange(grid.n_voxels))
     args = (rsp, grid, gantry, [0.0, 0.0, 0.0], [0.0, 0.4], [0.2, -0.3], [100.0, 100.0], pts, bm)
-    v1 = field_dose_influence(*args, rel_cutoff=0.0).toarray()
+    v1 = field_dose_influence(*args, rel_cutoff=0.0, engine="pencil-v1").toarray()
     v2 = field_dose_influence(*args, rel_cutoff=0.0, engine=MCS_ONLY).toarray()
     assert np.abs(v2 - v1).max() <= tol * v1.max()
 
@@ -142,7 +142,7 @@ def test_geometric_spread_widens_behind_lung(bm):
     pts = grid.centres(np.arange(grid.n_voxels))
     energy = 110.0
     args = (rsp, grid, 180.0, [0.0, 0.0, 0.0], [0.0], [0.0], [energy], pts, bm)
-    d1 = field_dose_influence(*args, rel_cutoff=0.0).toarray().reshape(shape)
+    d1 = field_dose_influence(*args, rel_cutoff=0.0, engine="pencil-v1").toarray().reshape(shape)
     d2 = field_dose_influence(*args, rel_cutoff=0.0, engine=MCS_ONLY).toarray().reshape(shape)
     x = grid.axis_cm(0)
 
@@ -214,7 +214,9 @@ def test_sub_beams_conserve_the_integral_and_match_the_single_beam_in_water(bm):
 
 
 def test_engine_names():
-    assert engine_options(None).is_v1 and engine_options("pencil-v1").is_v1
+    # the default is v2 since the study was re-made on it; v1 stays selectable
+    assert engine_options(None) == engine_options("pencil-v2") and not engine_options(None).is_v1
+    assert engine_options("pencil-v1").is_v1
     v2 = engine_options("pencil-v2")
     assert v2.geometric_mcs and v2.voxel_mean and v2.sub_beams == 1
     assert engine_options("pencil-v2-sub").sub_beams == 3

@@ -17,7 +17,10 @@ switchable for attribution (:class:`EngineOptions`); ``pencil-v2-sub`` adds the 
   (offsets carrying ``sub_beam_fraction`` of ``sigma_air^2``), each with the WEPL and the
   lateral-spread correction of its own axis at the point's geometric depth.
 
-The default stays ``pencil-v1`` until the study is re-made (issue 35 item 4).
+``pencil-v2`` is the default since the study was re-made on it (issue 35 item 4): against
+MCsquare on P101 it brings the 4DRO plan's CTV D98 at phase 0 from +8.0 % to +2.9 % and D50
+from +2.6 % to +1.8 % (results/notes/study-on-pencil-v2.md, the rule fixed before the run).
+``pencil-v1`` stays selectable: it made the results in ``results/engine-v1/``.
 """
 
 from __future__ import annotations
@@ -31,15 +34,15 @@ from ..core.errors import ConfigError
 
 #: Engine names ``ipao generate --engine`` accepts.
 ENGINES = ("pencil-v1", "pencil-v2", "pencil-v2-sub")
-#: The engine of the published results, still the default.
-DEFAULT_ENGINE = "pencil-v1"
+#: The engine of the published results and the default of ``ipao generate`` and ``ipao import``.
+DEFAULT_ENGINE = "pencil-v2"
 
 
 @dataclass(frozen=True)
 class EngineOptions:
     """What a pencil-beam engine does (see the module docstring)."""
 
-    name: str = DEFAULT_ENGINE
+    name: str = "pencil-v1"   # the options below are v1's
     geometric_mcs: bool = False
     voxel_mean: bool = False
     sub_beams: int = 1

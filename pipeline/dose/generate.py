@@ -201,7 +201,7 @@ def phase_matrix(phantom: Phantom, plan: PlanGeometry, s: int, voxel_index: np.n
                  beam_model, rsp: np.ndarray | None = None,
                  rel_cutoff: float = DEFAULT_REL_CUTOFF, engine=None) -> sp.csc_array:
     """Dose-influence matrix of phase ``s`` mapped to the reference phase (rows x spots), with
-    the dose engine ``engine`` (:func:`ipao.dose.engine.engine_options`; default v1)."""
+    the dose engine ``engine`` (:func:`ipao.dose.engine.engine_options`; default pencil-v2)."""
     from ..dose import field_dose_influence, rsp_from_density
 
     grid = phantom.grid
@@ -263,7 +263,7 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
         (docs/method.md §3.7); the 10 phases are computed exactly as without them
     lung_texture_sd : overrides ``anatomy.lung_texture_sd`` (relative sd of the lung density,
         a data ablation, docs/method.md §2.3); the output is ``<name>-t<sd>.h5`` when given
-    engine : dose engine, ``"pencil-v1"`` (default, the published results) or ``"pencil-v2"``
+    engine : dose engine, ``"pencil-v2"`` (default, the published results) or ``"pencil-v1"``
         (:mod:`ipao.dose.engine`, docs/method.md §4.2); recorded in the provenance
         (``dose_engine``); the output is ``<name>-<engine>.h5`` for a non-default engine
 

@@ -193,8 +193,9 @@ def field_dose_influence(
     return_wepl : bool
         Also return the WEPL used.
     engine : str or EngineOptions, optional
-        ``"pencil-v1"`` (default, this module's model) or ``"pencil-v2"``
-        (:mod:`ipao.dose.engine`); v2 needs ``rsp`` and ``grid`` (``wepl_cm`` is not allowed).
+        ``"pencil-v1"`` (this module's model) or ``"pencil-v2"`` (default,
+        :data:`ipao.dose.engine.DEFAULT_ENGINE`); v2 needs ``rsp`` and ``grid``, so precomputed
+        ``wepl_cm`` goes with ``engine="pencil-v1"``.
 
     Returns
     -------
