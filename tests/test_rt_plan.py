@@ -556,3 +556,35 @@ def test_import_a_plan_then_evaluate_and_start_ipao_from_it(tiny_exported, tmp_p
     summary = evaluate_file(path, tmp_path / "res", ("imported", "ipao"), 2, progress=False,
                             ipao_start="imported")
     assert any("from-imported" in str(f) for f in summary["files"])
+
+
+def test_a_range_shifter_goes_out_and_comes_back(tmp_path):
+    """A field with a 4 cm WET range shifter 25 cm from the isocentre: written as
+    RangeShifterSequence + settings on each layer, read back as the same shifter; spot order,
+    energies and MU kept."""
+    from ipao.dicom.rt_plan import DicomContext, IonPlanSpots, build_rt_ion_plan
+    from ipao.dicom.rt_plan_read import read_rt_ion_plan
+
+    bm = load_default_beam_model()
+    lo, _ = bm.energy_range_mev
+    e = np.array([lo + 20.0, lo + 20.0, lo + 10.0, lo + 5.0])
+    plan = IonPlanSpots(np.array([180.0, 270.0]), np.array([1.0, -2.0, 3.0]),
+                        np.array([0, 0, 0, 1], np.int32), np.array([0, 0, 1, 2], np.int32), e,
+                        np.array([0.5, 0.0, -0.5, 1.0]), np.array([0.0, 0.0, 0.5, -1.0]),
+                        np.array([1.5, 0.25, 3.0, 0.75]), np.array([4.0, 0.0]),
+                        range_shifter_distance_cm=25.0)
+    ctx = DicomContext("p", "p", "1.2.3.1", FRAME, RTSTRUCT, "test")
+    build_rt_ion_plan(plan, ctx, "RS", bm, 0.02, "1.2.3.2", "1.2.3.3").save_as(
+        tmp_path / "rp.dcm", enforce_file_format=True)
+    ds = pydicom.dcmread(tmp_path / "rp.dcm")
+    b0, b1 = ds.IonBeamSequence
+    assert b0.NumberOfRangeShifters == 1 and b1.NumberOfRangeShifters == 0
+    st = b0.IonControlPointSequence[0].RangeShifterSettingsSequence[0]
+    assert st.RangeShifterSetting == "IN" and st.RangeShifterWaterEquivalentThickness == 40.0
+    back = read_rt_ion_plan(tmp_path / "rp.dcm", bm, FRAME, RTSTRUCT, isocentre_cm=[1, -2, 3])
+    np.testing.assert_allclose(back.range_shifter_wet_cm, [4.0, 0.0])
+    assert back.range_shifter_distance_cm == pytest.approx(25.0)
+    np.testing.assert_array_equal(back.layer, plan.layer)
+    for k in ("energy_mev", "y_cm", "z_cm", "mu"):
+        np.testing.assert_allclose(getattr(back, k), getattr(plan, k), rtol=1e-7)
+    np.testing.assert_allclose(back.gantry_deg, [180.0, 270.0])

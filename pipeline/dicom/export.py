@@ -133,6 +133,39 @@ def _file_meta(pydicom, sop_class: str, sop_uid: str):
     return meta
 
 
+def check_new_directory(out: Path) -> Path:
+    """IpaoError (one line) unless ``out`` is new or an empty directory whose parent can be
+    created and written; returns the parent."""
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise IpaoError(f"{out}: exists and is not an empty directory; choose a new one")
+    parent = out.parent if str(out.parent) else Path(".")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise IpaoError(f"{parent}: cannot create directory ({exc.strerror})") from None
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise IpaoError(f"{parent}: directory is not writable")
+    return parent
+
+
+@contextlib.contextmanager
+def new_directory(out: Path):
+    """Yield a temporary directory beside ``out`` (checked by :func:`check_new_directory`);
+    renamed onto ``out`` when the block ends, removed if it raises: a failed write leaves no
+    directory behind."""
+    parent = check_new_directory(out)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
+    try:
+        yield tmp
+        if out.exists():
+            out.rmdir()
+        os.replace(tmp, out)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            shutil.rmtree(tmp)
+        raise
+
+
 def export_phantom_dicom(phantom, out_dir: str | Path, calibration: HuCalibration,
                          identity: str = "") -> ExportReport:
     """Write ``phantom`` (an :class:`ipao.model.phantom.Phantom`) as DICOM into ``out_dir``
@@ -194,15 +227,7 @@ def write_4dct(out_dir: str | Path, name: str, identity: str, n_phases: int, sli
     """
     pydicom = _pydicom()
     out = Path(out_dir)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise IpaoError(f"{out}: exists and is not an empty directory; choose a new one")
-    parent = out.parent if str(out.parent) else Path(".")
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise IpaoError(f"{parent}: cannot create directory ({exc.strerror})") from None
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise IpaoError(f"{parent}: directory is not writable")
+    check_new_directory(out)
 
     nx, ny = shape_xy
     z_mm = np.asarray(z_mm, float)
@@ -216,12 +241,11 @@ def write_4dct(out_dir: str | Path, name: str, identity: str, n_phases: int, sli
     x0 = float(origin_mm[0])
     y0 = -(float(origin_mm[1]) + (ny - 1) * pixel_mm)
 
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
     files = 0
     hu_lo, hu_hi = np.inf, -np.inf
     ref_images: list[tuple[str, float]] = []
     ref_series = ""
-    try:
+    with new_directory(out) as tmp:
         for s in range(n_phases):
             series_uid = _uid(pydicom, name, identity, "series", s)
             if s == ref:
@@ -267,13 +291,6 @@ def write_4dct(out_dir: str | Path, name: str, identity: str, n_phases: int, sli
             pydicom, tmp / "RS_reference.dcm", name, identity, study_uid, frame_uid,
             ref_series, ref_images, now, ref, outlines)
         files += 1
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            shutil.rmtree(tmp)
-        raise
     return ExportReport(directory=out, n_phases=n_phases, n_slices=nz, rois=rois,
                         n_contours=n_contours, files=files, hu_range=(hu_lo, hu_hi),
                         study_uid=study_uid, frame_of_reference_uid=frame_uid,

@@ -29,18 +29,15 @@ failed export leaves nothing behind.
 
 from __future__ import annotations
 
-import contextlib
 import datetime
 import hashlib
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..core.errors import IpaoError
+from .export import check_new_directory, new_directory
 from .rt_plan import DicomContext, IonPlanSpots, build_rt_ion_plan, uid
 
 RT_STRUCTURE_SET_STORAGE = "1.2.840.10008.5.1.4.1.1.481.3"
@@ -221,8 +218,7 @@ def export_plans(spot_file: str | Path, out_dir: str | Path, methods: tuple[str,
     from .rt_dose import build_rt_dose
 
     out = Path(out_dir)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise IpaoError(f"{out}: exists and is not an empty directory; choose a new one")
+    check_new_directory(out)
     if int(scenario) < -1:
         raise IpaoError(f"--scenario must be -1 (nominal) or >= 0, got {scenario}")
     meta = read_spot_data(spot_file, matrices=False)
@@ -276,23 +272,8 @@ def export_plans(spot_file: str | Path, out_dir: str | Path, methods: tuple[str,
             n_spots=spots.n_spots, n_layers=int(np.unique(spots.layer).size),
             total_mu=float(spots.mu.sum()), dose_max_gy=float(full.max()),
             metrics=scenario_metrics(dl.dose, meta.rois, meta.voxel_volume), plan_uid=plan_uid))
-    parent = out.parent if str(out.parent) else Path(".")
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise IpaoError(f"{parent}: cannot create directory ({exc.strerror})") from None
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise IpaoError(f"{parent}: directory is not writable")
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
-    try:
+    with new_directory(out) as tmp:
         for m, rp, rd in objects:
             rp.save_as(tmp / f"RP_{m}.dcm", enforce_file_format=True)
             rd.save_as(tmp / f"RD_{m}.dcm", enforce_file_format=True)
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            shutil.rmtree(tmp)
-        raise
     return report

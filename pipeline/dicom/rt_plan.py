@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..core.errors import IpaoError
+from .export import _common, _file_meta, _pydicom, _uid
 from .plan_coordinates import patient_mm, spot_map_mm
 
 RT_ION_PLAN_STORAGE = "1.2.840.10008.5.1.4.1.1.481.8"
@@ -87,13 +88,6 @@ class IonPlanSpots:
     def n_spots(self) -> int:
         return int(self.field.size)
 
-    def spot_table(self):
-        """The spots as an :class:`ipao.core.store.SpotTable`."""
-        from ..core.store import SpotTable
-        return SpotTable(field=self.field.astype(np.int32), layer=self.layer.astype(np.int32),
-                         energy_mev=self.energy_mev.astype(np.float64),
-                         y_cm=self.y_cm.astype(np.float64), z_cm=self.z_cm.astype(np.float64))
-
 
 @dataclass
 class DicomContext:
@@ -110,17 +104,9 @@ class DicomContext:
     patient_position: str = "HFS"
 
 
-def _pydicom():
-    try:
-        import pydicom
-    except ImportError:  # pragma: no cover - the dependency is declared
-        raise IpaoError("DICOM needs pydicom: pip install 'ipao[dicom]'") from None
-    return pydicom
-
-
 def uid(*parts) -> str:
     """A reproducible UID of ``parts`` (as :mod:`ipao.dicom.export` derives its UIDs)."""
-    return _pydicom().uid.generate_uid(entropy_srcs=["ipao", *map(str, parts)])
+    return _uid(_pydicom(), *parts)
 
 
 def ds_value(v: float):
@@ -131,37 +117,20 @@ def ds_value(v: float):
 def common_module(ds, ctx: DicomContext, modality: str, series_uid: str, series_number: int,
                   description: str, now: datetime.datetime) -> None:
     """Patient, General Study, RT Series / General Series, Frame of Reference, General
-    Equipment and SOP Common attributes shared by the written objects."""
-    ds.PatientName = ctx.patient_name
+    Equipment and SOP Common attributes shared by the written objects (the 4DCT export's,
+    with the patient ID and study ID of the context)."""
+    _common(_pydicom(), ds, ctx.patient_name, ctx.study_uid, ctx.frame_uid, modality,
+            series_uid, series_number, description, now)
+    del ds.StudyDescription  # the CT's study is described by the CT
     ds.PatientID = ctx.patient_id
-    ds.PatientBirthDate = ""
-    ds.PatientSex = ""
-    ds.StudyInstanceUID = ctx.study_uid
     ds.StudyID = ctx.study_id
-    ds.StudyDate = now.strftime("%Y%m%d")
-    ds.StudyTime = now.strftime("%H%M%S")
-    ds.AccessionNumber = ""
-    ds.ReferringPhysicianName = ""
-    ds.SeriesInstanceUID = series_uid
-    ds.SeriesNumber = series_number
-    ds.SeriesDescription = description
-    ds.Modality = modality
     ds.OperatorsName = ""
-    ds.Manufacturer = "ipao"
-    ds.FrameOfReferenceUID = ctx.frame_uid
-    ds.PositionReferenceIndicator = ""
     ds.InstanceCreationDate = now.strftime("%Y%m%d")
     ds.InstanceCreationTime = now.strftime("%H%M%S")
 
 
 def file_meta(sop_class: str, sop_uid: str):
-    pydicom = _pydicom()
-    meta = pydicom.dataset.FileMetaDataset()
-    meta.MediaStorageSOPClassUID = sop_class
-    meta.MediaStorageSOPInstanceUID = sop_uid
-    meta.TransferSyntaxUID = pydicom.uid.ExplicitVRLittleEndian
-    meta.ImplementationClassUID = pydicom.uid.PYDICOM_IMPLEMENTATION_UID
-    return meta
+    return _file_meta(_pydicom(), sop_class, sop_uid)
 
 
 def check_deliverable(plan: IonPlanSpots, beam_model, min_mu: float, what: str) -> None:
