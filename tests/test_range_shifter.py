@@ -80,3 +80,30 @@ def test_both_engines_see_the_shifter(engine):
         assert 5 < np.argmax(d) < 115   # the peak inside the box
         peaks.append(float(pts[np.argmax(d), 0]))
     assert abs(abs(peaks[0] - peaks[1]) - 3.0) <= 0.15
+
+
+def test_a_phantom_plan_with_a_range_shifter():
+    """[plan] range_shifter_wet_cm on tiny: the same layer depths in the patient, each nominal
+    energy reaching its depth plus the slab; the field's beam model carries the slab; a field
+    too shallow for the machine without one is refused, naming the key."""
+    from dataclasses import replace
+
+    from builds import built
+
+    from ipao.dose import energy_from_range
+    from ipao.dose.plan_geometry import build_plan_geometry, plan_config
+
+    cfg, ph, plan = built("tiny")
+    pc = replace(plan_config(cfg), range_shifter_wet_cm=(2.0,))
+    shifted = build_plan_geometry(ph, pc)
+    assert np.array_equal(np.unique(shifted.depth_cm), np.unique(plan.depth_cm))
+    assert np.allclose(shifted.energy_mev, energy_from_range(shifted.depth_cm + 2.0))
+    assert shifted.field_beam_model(0, BM).range_shifter.wet_cm == 2.0
+    assert plan.field_beam_model(0, BM) is BM
+    # a machine whose lowest energy is deeper than tiny's shallowest layer
+    deep = type(BM)(energy_mev=[120.0, 230.0], sigma_air_cm=[0.4, 0.3], sigma_e_mev=[0.5, 1.0],
+                    protons_per_mu=[1e8, 1e8], name="deep")
+    with pytest.raises(ConfigError, match=r"range_shifter_wet_cm, one value per field"):
+        build_plan_geometry(ph, plan_config(cfg), beam_model=deep)
+    auto = build_plan_geometry(ph, plan_config(cfg), beam_model=deep, auto_range_shifter=True)
+    assert auto.range_shifter_wet_cm[0] > 0 and auto.energy_mev.min() >= 120.0 - 1e-9

@@ -307,6 +307,10 @@ def generate_phantom(name_or_cfg: str | Path | PhantomConfig, out_dir: str | Pat
             "isocentre_cm": ",".join(f"{v:.6f}" for v in plan.isocentre_cm),
             "motion_scale_factor": factor,
             "lung_texture_sd": float(phantom.anatomy.lung_texture_sd), **eng.provenance()}
+    if plan.range_shifter_wet_cm is not None and np.any(plan.range_shifter_wet_cm > 0):
+        # only when asked for ([plan] range_shifter_wet_cm): the study's files stay as they were
+        prov["range_shifter_wet_cm"] = ",".join(f"{w:g}" for w in plan.range_shifter_wet_cm)
+        prov["range_shifter_distance_cm"] = float(plan.config.range_shifter_distance_cm)
     if phantom.lung_texture is not None:
         prov["lung_texture_length_cm"] = float(phantom.anatomy.lung_texture_length_cm)
         prov["lung_texture_seed"] = int(phantom.anatomy.lung_texture_seed)
