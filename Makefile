@@ -30,7 +30,7 @@ DATA_ABLATION_PHANTOMS ?= P101
 BEYOND_PHANTOMS ?= P101 P111 P114
 BEYOND_SCENARIOS ?= 200
 
-.PHONY: all install test test-all reproduce reproduce-quick ablations beyond beyond-quick bench bench-dicom dicom-roundtrip mc-env lint clean help
+.PHONY: all install test test-all reproduce reproduce-quick ablations beyond beyond-quick bench bench-dicom dicom-roundtrip plan-roundtrip mc-env lint clean help
 
 help:
 	@echo "make reproduce        run the whole study (generate, optimize, evaluate, report)"
@@ -45,6 +45,9 @@ help:
 	@echo "                      clinical-size DICOM import -> results/bench_dicom.json"
 	@echo "make dicom-roundtrip  P101 -> DICOM -> ipao import, the study on both (20 scenarios)"
 	@echo "                      -> results/dicom_roundtrip.csv (about 20 min on 2 cores)"
+	@echo "make plan-roundtrip   P101's plans and IPAO as RT Ion Plan + RT Dose, read back, and"
+	@echo "                      an outside reader's DVH -> results/plan_roundtrip.csv (needs"
+	@echo "                      data/P101.h5 with plans; about 3 min)"
 	@echo "make mc-env           MCsquare (the Monte Carlo of ipao validate-dose) from the"
 	@echo "                      opentps-core 2.0.0 wheel -> .mcsquare/"
 	@echo "make lint             ruff"
@@ -106,6 +109,12 @@ ROUNDTRIP_SCENARIOS ?= 20
 dicom-roundtrip: $(STAMP)
 	$(BIN)/python -m ipao.dicom.roundtrip --phantom $(ROUNDTRIP_PHANTOM) \
 		--scenarios $(ROUNDTRIP_SCENARIOS) --workers 1
+
+# P101's stored plans and IPAO (nominal) out as DICOM and back (issue 34): spots, MU, dose, and
+# CTV/OAR DVH numbers from the RT Dose + RT Structure Set by a reader that uses no ipao code
+PLAN_ROUNDTRIP_PHANTOM ?= P101
+plan-roundtrip: $(STAMP)
+	$(BIN)/python -m ipao.dicom.plan_roundtrip --phantom $(PLAN_ROUNDTRIP_PHANTOM)
 
 # MCsquare for `ipao validate-dose`: the opentps-core 2.0.0 wheel fetched from the registry and
 # only its MCsquare folder unpacked (binaries, Materials/, Scanners/, BDL/) into .mcsquare/

@@ -397,39 +397,23 @@ def test_the_written_objects_carry_their_required_attributes(tiny_exported):
 
 
 def _outside_dvh(rd_path, ct_dir, rs_path, roi_name):
-    """D98 and D2 of an ROI from an RT Dose and RT Structure Set, with pydicom, SimpleITK and
-    matplotlib only (no ipao code): the dose resampled (linear) onto the reference CT, the ROI
-    filled from its contours at the CT's pixel centres."""
-    import SimpleITK as sitk
-    from matplotlib.path import Path as PolyPath
+    from ipao.dicom.outside_dvh import roi_dose_at_volumes
+    return roi_dose_at_volumes(rd_path, ct_dir, rs_path, roi_name)
 
-    rd = pydicom.dcmread(rd_path)
-    dose = rd.pixel_array.astype(np.float64) * float(rd.DoseGridScaling)   # (frames, rows, cols)
-    img = sitk.GetImageFromArray(dose)
-    img.SetSpacing((float(rd.PixelSpacing[1]), float(rd.PixelSpacing[0]),
-                    float(rd.GridFrameOffsetVector[1]) - float(rd.GridFrameOffsetVector[0])))
-    img.SetOrigin(tuple(float(v) for v in rd.ImagePositionPatient))
-    reader = sitk.ImageSeriesReader()
-    ct = sitk.ReadImage(reader.GetGDCMSeriesFileNames(str(ct_dir)))
-    on_ct = sitk.GetArrayFromImage(sitk.Resample(img, ct, sitk.Transform(), sitk.sitkLinear, 0.0))
-    rs = pydicom.dcmread(rs_path)
-    number = next(r.ROINumber for r in rs.StructureSetROISequence if r.ROIName == roi_name)
-    contours = next(c for c in rs.ROIContourSequence if c.ReferencedROINumber == number)
-    nz, ny, nx = on_ct.shape
-    ox, oy, oz = ct.GetOrigin()
-    sx, sy, sz = ct.GetSpacing()
-    cols, rows = np.meshgrid(ox + sx * np.arange(nx), oy + sy * np.arange(ny))
-    centres = np.stack([cols.ravel(), rows.ravel()], axis=1)
-    mask = np.zeros(on_ct.shape, bool)
-    for c in contours.ContourSequence:
-        pts = np.asarray(c.ContourData, float).reshape(-1, 3)
-        k = int(round((pts[0, 2] - oz) / sz))
-        inside = PolyPath(pts[:, :2]).contains_points(centres).reshape(ny, nx)
-        mask[k] ^= inside   # holes: even-odd
-    # D_x: the lowest dose of the hottest x % of the ROI's volume (equal voxels)
-    d = np.sort(on_ct[mask])[::-1]
-    at = [max(int(np.ceil(x / 100.0 * d.size)) - 1, 0) for x in (98.0, 2.0)]
-    return float(d[at[0]]), float(d[at[1]])
+
+def test_the_outside_reader_imports_nothing_from_ipao():
+    import ast
+    import inspect
+
+    import ipao.dicom.outside_dvh as mod
+
+    names = set()
+    for node in ast.walk(ast.parse(inspect.getsource(mod))):
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            names.add("." * node.level + (node.module or ""))
+    assert names <= {"__future__", "numpy", "pydicom", "SimpleITK", "matplotlib.path"}, names
 
 
 OUTSIDE: dict[str, tuple[float, float]] = {}
