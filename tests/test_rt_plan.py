@@ -309,6 +309,7 @@ def test_round_trip_gives_the_same_spots_mu_and_dose(tiny_exported):
                                       np.unique(s.layer[idx], return_inverse=True)[1])
         # MU: 32-bit float weights times a 16-character beam meterset
         np.testing.assert_allclose(p.mu, w[idx], rtol=2e-7)
+        assert np.all(p.mu >= w[idx])  # 32-bit weights rounded up: never below the minimum MU
         # the read plan's nominal dose is ipao's within 0.1 % of its maximum
         back = np.zeros(data.n_spots)
         back[idx] = p.mu

@@ -133,6 +133,16 @@ def file_meta(sop_class: str, sop_uid: str):
     return _file_meta(_pydicom(), sop_class, sop_uid)
 
 
+def float32_up(w: np.ndarray) -> np.ndarray:
+    """``w`` as the nearest 32-bit floats not below it (``ScanSpotMetersetWeights`` is FL):
+    a spot at the minimum MU stays at or above it when read back; at most 1 ulp (1.2e-7
+    relative) more."""
+    w32 = np.asarray(w, np.float64).astype(np.float32)
+    low = w32.astype(np.float64) < w
+    w32[low] = np.nextafter(w32[low], np.float32(np.inf))
+    return w32.astype(np.float64)
+
+
 def check_deliverable(plan: IonPlanSpots, beam_model, min_mu: float, what: str) -> None:
     """IpaoError (one line) if a spot's MU is below ``min_mu`` (or not finite) or an energy
     lies outside the beam model's table."""
@@ -230,7 +240,7 @@ def build_rt_ion_plan(plan: IonPlanSpots, ctx: DicomContext, label: str, beam_mo
             s = idx[plan.layer[idx] == lay]
             energy = float(plan.energy_mev[s[0]])
             pos = [float(v) for v in spot_map_mm(plan.y_cm[s], plan.z_cm[s])]
-            w = np.asarray(plan.mu[s], float)
+            w = float32_up(np.asarray(plan.mu[s], float))
             for half in (0, 1):
                 cp = Dataset()
                 cp.ControlPointIndex = 2 * k + half
