@@ -274,6 +274,7 @@ def tiny_exported(tiny_planned, tmp_path_factory):
     return tiny_planned, root / "ct", root / "plans", report
 
 
+@pytest.mark.slow  # tiny's DICOM and plan export round trip (~70 s): make test-all
 def test_round_trip_gives_the_same_spots_mu_and_dose(tiny_exported):
     from ipao.core.config import load_experiment_config
     from ipao.core.store import read_spot_data
@@ -375,6 +376,7 @@ TYPE2 = {
 }
 
 
+@pytest.mark.slow  # tiny's DICOM and plan export round trip (~70 s): make test-all
 def test_the_written_objects_carry_their_required_attributes(tiny_exported):
     _, _, plans, report = tiny_exported
     for m in report.methods:
@@ -420,6 +422,7 @@ def test_the_outside_reader_imports_nothing_from_ipao():
 OUTSIDE: dict[str, tuple[float, float]] = {}
 
 
+@pytest.mark.slow  # tiny's DICOM and plan export round trip (~70 s): make test-all
 def test_an_outside_reader_gets_ipaos_dvh_numbers(tiny_exported):
     """CTV D98 and D2 and the heart's and esophagus' D2 of every method from the RT Dose +
     RT Structure Set by pydicom, SimpleITK and matplotlib alone, within 0.5 % of the
@@ -477,6 +480,7 @@ def _ct_with(tmp_path, ct, *plans):
     return d
 
 
+@pytest.mark.slow  # tiny's DICOM and plan export round trip (~70 s): make test-all
 def test_import_refuses_a_plan_on_another_frame_before_registering(tiny_exported, tmp_path):
     from ipao.core.config import load_phantom_config
     from ipao.dicom.spot_import import import_dicom
