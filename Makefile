@@ -36,7 +36,7 @@ help:
 	@echo "make reproduce        run the whole study (generate, optimize, evaluate, report)"
 	@echo "make reproduce-quick  the same on the tiny phantom with few scenarios (minutes)"
 	@echo "make test             the fast tests (tiny and synthetic data; about 5 min): before each commit"
-	@echo "make test-all         every test, the study-scale ones too (about 20 min; what CI runs)"
+	@echo "make test-all         every test, the study-scale ones too (about 9 min; what CI runs)"
 	@echo "make ablations        the IPAO ablation study (data/ablations.toml; the predictor"
 	@echo "                      ablations on all 500 scenarios) -> results/ablations/"
 	@echo "make beyond           the study under irregular breathing and delivery-time uncertainty"
