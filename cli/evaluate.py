@@ -65,8 +65,15 @@ def evaluate(
                                          "(nominal) or re-times from the true start of each layer (retime)."),
     ipao_start: str = typer.Option("4dro", "--ipao-start",
                                    help="Stored plan IPAO starts from: 4dro (the study) or, e.g., "
-                                        "imported (the plan ipao import --plan read); files get "
-                                        "-from-<plan> in their name."),
+                                        "imported (the plan ipao import --plan read) or "
+                                        "4dro-robust; files get -from-<plan> in their name."),
+    uncertainty: str = typer.Option(
+        "", "--uncertainty", metavar="NAMES",
+        help="Deliver every plan on the dose under these setup / range errors (comma-separated: "
+             "nominal, x+3mm, range-3.5%, x+3mm_range+3.5%, or the sets lung, lung-combined, "
+             "lung-all; stored by ipao generate --uncertainty) while IPAO plans on its model "
+             "(the nominal dose). One run per scenario on the same breathing scenarios, files "
+             "<tag>-<scenario>; then uncertainty_<tag>.csv and .png over them."),
 ) -> None:
     """Replay the nominal and N sampled breathing scenarios for every plan, and run IPAO.
 
@@ -108,24 +115,73 @@ def evaluate(
     motion, timing, ipao_timing = motion.strip().lower(), timing.strip().lower(), ipao_timing.strip().lower()
     start = "" if ablation is not None or ipao_start == "4dro" else f"-from-{ipao_start}"
     tag = (ablation or predictor) + start + model_suffix(motion, timing, ipao_timing)
-    for name in (f"scenarios_{tag}.csv", f"dvh_{tag}.h5", f"layers_{tag}.csv",
-                 f"timings_{tag}.csv", f"cycles{model_suffix(motion)}.csv"):
-        check_output_path(out / name, inputs=[spot_file, config, motion_trace])
+    errors = _error_names(uncertainty)
+    tags = [tag if e == "nominal" else f"{tag}-{e}" for e in errors] if errors else [tag]
+    for t in tags:
+        for name in (f"scenarios_{t}.csv", f"dvh_{t}.h5", f"layers_{t}.csv",
+                     f"timings_{t}.csv", f"cycles{model_suffix(motion)}.csv"):
+            check_output_path(out / name, inputs=[spot_file, config, motion_trace])
+    if errors:
+        for name in (f"uncertainty_{tag}.csv", f"uncertainty_{tag}.png"):
+            check_output_path(out / name, inputs=[spot_file, config])
     try:
         executor = make_executor(workers, scheduler, dask_local)
     except (OSError, TimeoutError) as exc:
         raise IpaoError(f"cannot start the executor ({str(exc).splitlines()[0][:100] if str(exc) else type(exc).__name__})") from None
+    summaries = []
     try:
-        summary = evaluate_file(spot_file, out, names, scenarios, predictor, config, executor,
-                                force=force, progress=not quiet, ipao_solver=solver, ipao_budget=budget,
-                                ablation=ablation, ablations_file=ablations, motion=motion,
-                                timing=timing, ipao_clock=ipao_timing, motion_trace=motion_trace,
-                                ipao_start=ipao_start)
+        for e in errors or [""]:
+            summary = evaluate_file(spot_file, out, names, scenarios, predictor, config, executor,
+                                    force=force, progress=not quiet, ipao_solver=solver,
+                                    ipao_budget=budget, ablation=ablation, ablations_file=ablations,
+                                    motion=motion, timing=timing, ipao_clock=ipao_timing,
+                                    motion_trace=motion_trace, ipao_start=ipao_start,
+                                    uncertainty="" if e == "nominal" else e)
+            summaries.append(summary)
+            rate = scenarios_per_second(summary)
+            label = f"[{e}] " if errors else ""
+            typer.echo(f"{label}{summary['scenarios']} scenarios ({summary['evaluated_now']} "
+                       f"evaluated now, {summary['seconds']:.1f} s, {rate:.2f} scenarios/s with "
+                       f"{executor.name} x{executor.workers})")
+            for f in summary["files"]:
+                typer.echo(f"  wrote {f}")
     finally:
         executor.close()
-    rate = scenarios_per_second(summary)
-    typer.echo(f"{summary['scenarios']} scenarios ({summary['evaluated_now']} evaluated now, "
-               f"{summary['seconds']:.1f} s, {rate:.2f} scenarios/s with {executor.name}"
-               f" x{executor.workers})")
-    for f in summary["files"]:
-        typer.echo(f"  wrote {f}")
+    if errors:
+        _uncertainty_report(out, spot_file, config, tag, errors)
+
+
+def _error_names(spec: str) -> list[str]:
+    """``--uncertainty``'s scenarios, canonical names, ``nominal`` kept where given."""
+    from ipao.dose.uncertainty import scenario_list
+
+    if not spec.strip():
+        return []
+    items = [s.strip() for s in spec.split(",") if s.strip()]
+    out = []
+    for item in items:
+        names = ["nominal"] if item == "nominal" else [s.name for s in scenario_list(item)]
+        out.extend(n for n in names if n not in out)
+    return out
+
+
+def _uncertainty_report(out: Path, spot_file: Path, config, tag: str, errors: list[str]) -> None:
+    """uncertainty_<tag>.csv and .png over the runs just made (with the nominal run of the same
+    tag when it is in ``out``)."""
+    from ipao.core.atomic import write_frame_atomic
+    from ipao.core.config import load_experiment_config
+    from ipao.core.store import read_spot_data
+    from ipao.report.uncertainty import Family, uncertainty_figure, uncertainty_table
+
+    meta = read_spot_data(spot_file, matrices=False)
+    cfg = load_experiment_config(config)
+    scen = list(errors)
+    if "nominal" not in scen and (out / f"scenarios_{tag}.csv").exists():
+        scen.insert(0, "nominal")
+    labels = {m: m for m in ("4dro", "ipo", "ipro", "4dro-robust", "imported")}
+    labels["ipao"] = "ipao" if tag == "study" else f"ipao-{tag}"
+    table = uncertainty_table(out, meta.name, scen, cfg.prescription_gy, (Family(tag, labels),),
+                              require_all=True)
+    write_frame_atomic(out / f"uncertainty_{tag}.csv", table.round(4))
+    uncertainty_figure(table, out / f"uncertainty_{tag}.png")
+    typer.echo(f"  wrote {out / f'uncertainty_{tag}.csv'}, {out / f'uncertainty_{tag}.png'}")

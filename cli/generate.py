@@ -69,8 +69,19 @@ def generate(
                                  "$IPAO_MCSQUARE, else ./.mcsquare; `make mc-env`)."),
     extend: Path = typer.Option(
         None, "--extend",
-        help="Add the --extra-amplitudes phases to this existing spot-data file of the phantom "
-             "instead of generating a new one (its plans stay valid)."),
+        help="Add the --extra-amplitudes phases, or the --uncertainty scenarios, to this "
+             "existing spot-data file of the phantom instead of generating a new one (its plans "
+             "stay valid)."),
+    uncertainty: str = typer.Option(
+        "", "--uncertainty", metavar="NAMES",
+        help="Also compute the dose of the same spots under setup and range errors, one sidecar "
+             "file each in <stem>.uncertainty/: comma-separated scenario names (x+3mm, y-3mm, "
+             "z+2mm: the patient shifted along patient x/y/z relative to the beams; range+3.5%: "
+             "stopping power 3.5 % higher; joined by _ for a combined one, x+3mm_range-3.5%) or "
+             "sets: lung (+-3 mm per axis, +-3.5 % range: 8), lung-combined (12), lung-all (20). "
+             "Scenarios already stored are kept. P101: about 5 min and 1.6 GB per scenario."),
+    force: bool = typer.Option(False, "--force", help="--uncertainty: recompute scenarios "
+                                                      "already stored."),
 ) -> None:
     """Build matched 4D thorax phantoms, their plans and 10 dose-influence matrices each.
 
@@ -87,6 +98,9 @@ def generate(
         raise IpaoError(f"--motion-scale must be a number in [0, 3], got {motion_scale}")
     if lung_texture is not None and not (math.isfinite(lung_texture) and 0.0 <= lung_texture <= 1.0):
         raise IpaoError(f"--lung-texture must be a number in [0, 1], got {lung_texture}")
+    if engine == "mcsquare" and uncertainty.strip():
+        raise IpaoError("--uncertainty is for the analytical engines (Monte Carlo error scenarios "
+                        "are not offered)")
     if engine == "mcsquare":
         _generate_mc(phantom, out, spots_from, plan, primaries, batch_spots, threads, scheduler,
                      seed, mc_cache, mcsquare, beam_model, quiet, motion_scale, lung_texture,
@@ -103,10 +117,14 @@ def generate(
         raise IpaoError(f"--extra-amplitudes {extra_amplitudes!r} is not a comma-separated list of "
                         "numbers") from None
     extras = check_extra_amplitudes(extras)
+    scenarios = []
+    if uncertainty.strip():
+        from ipao.dose.uncertainty import scenario_list
+        scenarios = scenario_list(uncertainty)  # one-line errors for bad names, before any work
     if extend is not None:
         from ipao.dose.generate import extend_spot_file
-        if not extras:
-            raise IpaoError("--extend needs --extra-amplitudes")
+        if not extras and not scenarios:
+            raise IpaoError("--extend needs --extra-amplitudes or --uncertainty")
         if lung_texture is not None:
             raise IpaoError("--extend adds phases to an existing file; --lung-texture cannot change it")
         if engine is not None:
@@ -115,8 +133,14 @@ def generate(
         if beam_model is not None:
             from ipao.dose import BeamModel
             bm = BeamModel.from_toml(beam_model)
-        path = extend_spot_file(extend, extras, beam_model=bm, progress=not quiet)
-        typer.echo(f"  added extra phases at amplitudes {', '.join(f'{a:g}' for a in extras)} to {path}")
+        if not extend.is_file():
+            raise IpaoError(f"{extend}: no such spot-data file")
+        if extras:
+            path = extend_spot_file(extend, extras, beam_model=bm, progress=not quiet)
+            typer.echo(f"  added extra phases at amplitudes {', '.join(f'{a:g}' for a in extras)} "
+                       f"to {path}")
+        if scenarios:
+            _perturbed(extend, scenarios, bm, quiet, force)
         return
     out = out if out is not None else output_data_dir()
     from ipao.dose.generate import stem_suffix
@@ -155,8 +179,21 @@ def generate(
         typer.echo(f"  picture {fig}")
         if not all(m.ok for m in report.matches):
             failed.append(cfg.name)
+        if scenarios:
+            _perturbed(path, scenarios, bm, quiet, force)
     if failed:
         raise IpaoError(f"phantom(s) {', '.join(failed)} outside the matching tolerances (see above)")
+
+
+def _perturbed(spot_file: Path, scenarios, bm, quiet: bool, force: bool) -> None:
+    """The perturbed dose of ``scenarios`` for ``spot_file``, one line per scenario."""
+    from ipao.core.store import uncertainty_dir
+    from ipao.dose.perturbed import generate_perturbed
+
+    typer.echo(f"perturbed dose: {len(scenarios)} scenarios -> {uncertainty_dir(spot_file)}")
+    for r in generate_perturbed(spot_file, scenarios, beam_model=bm, progress=not quiet,
+                                force=force):
+        typer.echo(r.line())
 
 
 def _generate_mc(phantom, out, spots_from, plan, primaries, batch_spots, threads, scheduler,

@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from ipao.cli.common import user_errors
+from ipao.core.errors import IpaoError
 
 
 def format_summary(summary: dict) -> str:
@@ -59,7 +60,9 @@ def format_summary(summary: dict) -> str:
 def optimize(
     path: Path = typer.Argument(..., help="Spot-data HDF5 file (from `ipao generate` or your TPS)."),
     method: str = typer.Option("all", "--method", "-m",
-                               help="4dro | ipo | ipro | all (or a comma-separated list)."),
+                               help="4dro | ipo | ipro | all (or a comma-separated list); or, "
+                                    "alone, 4dro-robust: 4DRO robust to the phases and to setup "
+                                    "and range errors (needs ipao generate --uncertainty)."),
     budget: str = typer.Option(
         "default", "--budget", "-b",
         help="study (the source study's iteration counts) | converge (to budgets.converge_rtol) "
@@ -70,6 +73,14 @@ def optimize(
     store_as: str = typer.Option("4dro", "--store-as",
                                  help="Store the 4DRO plan under this name (with --method 4dro), "
                                       "e.g. 4dro-converge for the IPAO start-plan ablation."),
+    robust_errors: str = typer.Option(
+        "lung", "--robust-errors", metavar="NAMES",
+        help="--method 4dro-robust: the error scenarios (names or sets, as ipao generate "
+             "--uncertainty) it is robust to."),
+    robust_phases: str = typer.Option(
+        "0,5", "--robust-phases",
+        help="--method 4dro-robust: the breathing phases of each error scenario in the worst "
+             "case (the 10 nominal phases always are); default end-inhale and end-exhale."),
 ) -> None:
     """Optimize 4DRO, IPO and IPRO plans and store them beside the spot-data file.
 
@@ -79,8 +90,24 @@ def optimize(
     and budget is reused, else 4DRO runs first).
     """
     from ipao.core.config import load_experiment_config
-    from ipao.optimize.run import optimize_file, parse_methods
+    from ipao.optimize.run import optimize_file, parse_methods  # noqa: F401
 
+    if method.strip() == "4dro-robust":
+        from ipao.optimize.run import optimize_fourdro_robust
+        try:
+            phases = tuple(int(p) for p in robust_phases.split(",") if p.strip())
+        except ValueError:
+            raise IpaoError(f"--robust-phases {robust_phases!r}: comma-separated phase numbers "
+                            "0-9") from None
+        summary = optimize_fourdro_robust(path, budget, load_experiment_config(config),
+                                          progress=progress, errors=robust_errors, phases=phases)
+        m = summary["methods"]["4dro-robust"]
+        typer.echo(f"4dro-robust: worst case over {summary['robust_scenarios']} scenarios (10 "
+                   f"phases + phases {summary['robust_phases']} of {summary['robust_errors']}): "
+                   f"objective {m['objective']:.4g}, {m['iterations']} iterations, "
+                   f"{m['wall_s']:.1f} s; {summary['spots']['plan']} of "
+                   f"{summary['spots']['grid']} spots kept")
+        return
     methods = parse_methods(method)  # validate before reading anything
     # optimize_file checks the plan files (<stem>.plans/<method>.h5) before any work
     cfg = load_experiment_config(config)

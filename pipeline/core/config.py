@@ -616,7 +616,8 @@ class IpaoVariant:
 
     description: str = ""
     start_plan: str = field(default="4dro", metadata=check(
-        choices=("4dro", "4dro-converge", "ipo", "ipro"), doc="stored plan IPAO starts from",
+        choices=("4dro", "4dro-converge", "4dro-robust", "ipo", "ipro"),
+        doc="stored plan IPAO starts from",
         axis="start plan"))
     predictor: str = field(default="study", metadata=check(
         choices=("study", "oracle", "adaptive-period", "adaptive"), axis="predictor"))
@@ -643,6 +644,10 @@ class IpaoVariant:
     retime: int = field(default=0, metadata=check(
         0, 3, doc="re-timing rounds of the next layer: re-predict its phases from the times of "
                   "its new weights and solve again while a phase changes; 0 = none", axis="timing"))
+    model_errors: str = field(default="", metadata=check(
+        doc="setup / range error scenarios (ipao.dose.uncertainty names, comma-separated) whose "
+            "perturbed dose the layer problem averages its objective over, with the nominal "
+            "dose, equal weights; '' = the nominal dose only (the study's)", axis="dose model"))
 
 
 def variant_axes(variant: IpaoVariant) -> tuple[str, ...]:
@@ -658,7 +663,7 @@ def variant_axes(variant: IpaoVariant) -> tuple[str, ...]:
 
 #: Variants of data/ablations.toml that are named methods (``ipao evaluate -m ipao-NAME``,
 #: docs/method.md §7.5.2), not ablations: ``--ablations all`` leaves them out.
-NAMED_IPAO_METHODS = ("field",)
+NAMED_IPAO_METHODS = ("field", "model-range")
 
 
 def load_ablations(path: str | Path | None = None) -> dict[str, IpaoVariant]:

@@ -199,22 +199,32 @@ def dose_rows(phantom: Phantom) -> tuple[np.ndarray, dict[str, np.ndarray], dict
 
 def phase_matrix(phantom: Phantom, plan: PlanGeometry, s: int, voxel_index: np.ndarray,
                  beam_model, rsp: np.ndarray | None = None,
-                 rel_cutoff: float = DEFAULT_REL_CUTOFF, engine=None) -> sp.csc_array:
+                 rel_cutoff: float = DEFAULT_REL_CUTOFF, engine=None,
+                 error=None) -> sp.csc_array:
     """Dose-influence matrix of phase ``s`` mapped to the reference phase (rows x spots), with
-    the dose engine ``engine`` (:func:`ipao.dose.engine.engine_options`; default pencil-v2)."""
+    the dose engine ``engine`` (:func:`ipao.dose.engine.engine_options`; default pencil-v2).
+
+    ``error``: an :class:`ipao.dose.uncertainty.ErrorScenario` (setup shift and range error) the
+    same spots and rows are computed under; None or the nominal scenario: the nominal matrix,
+    bit for bit."""
     from ..dose import field_dose_influence, rsp_from_density
 
     grid = phantom.grid
     if rsp is None:
         rsp = rsp_from_density(phantom.density(s))
     pts = phantom.pull_points(s, grid.centres(voxel_index))
+    iso, scale = plan.isocentre_cm, 1.0
+    if error is not None and not error.is_nominal:
+        # the patient shifted by d relative to the beams = the beams shifted by -d in the
+        # patient's coordinates, where the rows (the tissue) stay put
+        iso, scale = error.isocentre_cm(plan.isocentre_cm), error.rsp_scale
     blocks = []
     for f, angle in enumerate(plan.gantry_deg):
         sl = plan.field_slice(f)
         blocks.append(field_dose_influence(
-            rsp, grid, float(angle), plan.isocentre_cm, plan.y_cm[sl], plan.z_cm[sl],
+            rsp, grid, float(angle), iso, plan.y_cm[sl], plan.z_cm[sl],
             plan.energy_mev[sl], pts, plan.field_beam_model(f, beam_model),
-            rel_cutoff=rel_cutoff, engine=engine))
+            rel_cutoff=rel_cutoff, engine=engine, rsp_scale=scale))
     mat = sp.hstack(blocks, format="csc") if len(blocks) > 1 else sp.csc_array(blocks[0])
     mat = sp.csc_array(mat, dtype=np.float32)
     mat.sort_indices()
@@ -435,23 +445,63 @@ def extend_spot_file(spot_file: str | Path, extra_amplitudes, beam_model=None,
     file (with its motion scale and dose cut-off); the file's spot table and voxel rows must be
     the rebuilt ones exactly, else a one-line :class:`IpaoError` (the file was made otherwise).
     """
-    from ..core.errors import IpaoError
-    from ..core.store import add_extra_dose, read_spot_data
-    from ..dose import load_default_beam_model, rsp_from_density
+    from ..core.store import add_extra_dose
 
     amps = check_extra_amplitudes(extra_amplitudes)
     if not amps:
+        from ..core.errors import IpaoError
         raise IpaoError("--extend needs --extra-amplitudes")
+    rb = rebuild_for(spot_file, beam_model)
+    if progress:
+        print(f"extend {rb.name}: {len(amps)} extra phases", flush=True)
+    mats = _extra_phase_matrices(rb.phantom, rb.plan, rb.voxel_index, rb.beam_model,
+                                 rb.rel_cutoff, amps, engine=rb.engine)
+    return add_extra_dose(spot_file, amps, mats)
+
+
+@dataclass
+class Rebuilt:
+    """A spot file's phantom and plan geometry rebuilt from its configuration (what adding
+    phases or error scenarios to an existing file computes with)."""
+
+    name: str
+    phantom: Phantom
+    plan: PlanGeometry
+    voxel_index: np.ndarray
+    beam_model: object
+    rel_cutoff: float
+    engine: str
+    rsp: list
+
+
+def rebuild_for(spot_file: str | Path, beam_model=None) -> Rebuilt:
+    """Rebuild the phantom, plan geometry and voxel rows of a spot file made by ``ipao
+    generate``, from the phantom configuration named in the file (with its motion scale,
+    lung texture, dose cut-off and engine). The file's spot table and voxel rows must be the
+    rebuilt ones exactly, else a one-line :class:`IpaoError` (the file was made otherwise)."""
+    from ..core.errors import IpaoError
+    from ..core.store import read_spot_data
+    from ..dose import load_default_beam_model, rsp_from_density
+
     meta = read_spot_data(spot_file, matrices=False)
     prov = meta.provenance
+    if prov.get("stage") == "import":
+        raise IpaoError(f"{spot_file}: an imported patient is rebuilt from its DICOM, not from a "
+                        "phantom configuration (add error scenarios with `ipao import "
+                        "--uncertainty`)")
     try:
         cfg = load_phantom_config(str(prov.get("phantom", meta.name)))
     except IpaoError:
         raise IpaoError(f"{spot_file}: phantom '{meta.name}' has no configuration to rebuild it "
                         "from (only files made by `ipao generate` can be extended)") from None
+    if str(prov.get("dose_engine", "")) == "mcsquare":
+        raise IpaoError(f"{spot_file}: a Monte Carlo spot file cannot be extended (its spots "
+                        "come from another file); extend the analytical one")
     factor = float(prov.get("motion_scale_factor", 1.0))
     rel_cutoff = float(prov.get("rel_cutoff", DEFAULT_REL_CUTOFF))
     engine = str(prov.get("dose_engine", "pencil-v1"))  # files before the switch: v1
+    if "lung_texture_sd" in prov:  # a data-ablation file overrides the configuration's
+        cfg = with_lung_texture(cfg, float(prov["lung_texture_sd"]))
     bm = beam_model if beam_model is not None else load_default_beam_model()
     phantom = build_phantom(cfg, reference_phase=int(meta.reference_phase), motion_factor=factor)
     rsp = [rsp_from_density(phantom.density(s)) for s in range(N_PHASES)]
@@ -463,9 +513,6 @@ def extend_spot_file(spot_file: str | Path, extra_amplitudes, beam_model=None,
                     for k in ("field", "layer", "energy_mev", "y_cm", "z_cm")))
     if not same:
         raise IpaoError(f"{spot_file}: its spots or voxel rows differ from phantom '{cfg.name}' "
-                        "rebuilt now (another configuration or ipao version); regenerate it with "
-                        "`ipao generate --extra-amplitudes` instead")
-    if progress:
-        print(f"extend {cfg.name}: {len(amps)} extra phases", flush=True)
-    mats = _extra_phase_matrices(phantom, plan, voxel_index, bm, rel_cutoff, amps, engine=engine)
-    return add_extra_dose(spot_file, amps, mats)
+                        "rebuilt now (another configuration or ipao version); regenerate it "
+                        "instead")
+    return Rebuilt(cfg.name, phantom, plan, voxel_index, bm, rel_cutoff, engine, rsp)

@@ -161,6 +161,7 @@ def field_dose_influence(
     wepl_cm: np.ndarray | None = None,
     return_wepl: bool = False,
     engine: str | EngineOptions | None = None,
+    rsp_scale: float = 1.0,
 ):
     """Dose per MU of every spot of one field at the given points.
 
@@ -196,6 +197,10 @@ def field_dose_influence(
         ``"pencil-v1"`` (this module's model) or ``"pencil-v2"`` (default,
         :data:`ipao.dose.engine.DEFAULT_ENGINE`); v2 needs ``rsp`` and ``grid``, so precomputed
         ``wepl_cm`` goes with ``engine="pencil-v1"``.
+    rsp_scale : float
+        A range error (:mod:`ipao.dose.uncertainty`): the stopping power is ``rsp * rsp_scale``
+        along every ray, each material's scattering power (pencil-v2) that of ``rsp``. 1 (the
+        default) leaves the computation exactly as without it.
 
     Returns
     -------
@@ -215,6 +220,11 @@ def field_dose_influence(
     if not rel_cutoff >= 0.0 or rel_cutoff >= 1.0:
         raise ValueError(f"rel_cutoff must be in [0, 1), got {rel_cutoff}")
     opts = engine_options(engine)
+    rsp_scale = float(rsp_scale)
+    if not (np.isfinite(rsp_scale) and 0.5 < rsp_scale < 2.0):
+        raise ValueError(f"rsp_scale must be in (0.5, 2), got {rsp_scale}")
+    if rsp_scale != 1.0 and wepl_cm is not None:
+        raise ValueError("rsp_scale needs rsp, not a precomputed wepl_cm")
     if not opts.is_v1:
         if wepl_cm is not None or rsp is None or grid is None:
             raise ValueError(f"engine {opts.name} needs rsp and grid, not wepl_cm")
@@ -222,10 +232,13 @@ def field_dose_influence(
 
         beam_model.check_energy(energies)
         return field_dose_influence_v2(rsp, grid, gantry_deg, isocentre_cm, sy, sz, energies,
-                                       pts, beam_model, rel_cutoff, opts, return_wepl)
+                                       pts, beam_model, rel_cutoff, opts, return_wepl,
+                                       rsp_scale=rsp_scale)
     if wepl_cm is None:
         if rsp is None or grid is None:
             raise ValueError("rsp and grid are needed when wepl_cm is not given")
+        if rsp_scale != 1.0:
+            rsp = np.asarray(rsp) * np.asarray(rsp_scale, dtype=np.asarray(rsp).dtype)
         wepl = wepl_at_points(rsp, grid, gantry_deg, pts)
     else:
         wepl = np.asarray(wepl_cm, dtype=np.float64).ravel()

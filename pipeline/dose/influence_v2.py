@@ -160,14 +160,18 @@ def _layer_pass(pu, pw, wepl, tq, dpt, box, order, cell_start, ncu, ncw, u0, w0,
 def field_dose_influence_v2(rsp: np.ndarray, grid: Grid, gantry_deg: float, isocentre_cm,
                             sy: np.ndarray, sz: np.ndarray, energies: np.ndarray,
                             pts: np.ndarray, beam_model: BeamModel, rel_cutoff: float,
-                            opts: EngineOptions, return_wepl: bool = False):
+                            opts: EngineOptions, return_wepl: bool = False,
+                            rsp_scale: float = 1.0):
     """:func:`ipao.dose.influence.field_dose_influence` with ``pencil-v2`` options (arguments
-    already checked there)."""
+    already checked there). ``rsp_scale``: the rays see ``rsp * rsp_scale`` (a range error), the
+    scattering power is each material's, from the unscaled ``rsp``."""
     n_pts, n_spots = len(pts), len(sy)
     empty = sp.csc_array((n_pts, n_spots), dtype=np.float32)
     if n_pts == 0:
         return (empty, np.zeros(0)) if return_wepl else empty
     keep = (None, scatter_from_rsp(np.asarray(rsp, np.float32))) if opts.geometric_mcs else (None,)
+    if rsp_scale != 1.0:
+        rsp = np.asarray(rsp) * np.asarray(rsp_scale, dtype=np.asarray(rsp).dtype)
     lat = beam_lattice(rsp, grid, gantry_deg, pts, keep=keep)
     wepl = lattice_wepl(lat)
     if n_spots == 0:

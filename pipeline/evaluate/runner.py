@@ -74,7 +74,7 @@ log = logging.getLogger("ipao")
 METHODS = ("4dro", "ipo", "ipro", "ipao")
 #: Stored plans evaluate replays beside the methods when asked (``-m imported``) and IPAO may
 #: start from (``--ipao-start``): a planning system's plan read by ``ipao import --plan``.
-EXTRA_PLANS = ("imported",)
+EXTRA_PLANS = ("imported", "4dro-robust")
 #: Per re-optimization point columns of layers_<run>.csv (see ipao.optimize.ipao.run_ipao).
 LAYER_COLUMNS = ("layer", "objective", "iterations", "predicted_correct", "signal_correct",
                  "weight_change", "phase_off_1", "phase_off_2", "phase_off_3plus", "wrong_half")
@@ -105,13 +105,24 @@ class RunSpec:
     motion_trace: str = ""               # recorded motion: the CSV trace
     motion_cm: float = 0.0               # irregular motion: cm of motion at amplitude 1
     start_plan: str = "4dro"             # IPAO's start plan without a variant (--ipao-start)
+    uncertainty: str = ""                # the setup / range error delivered (--uncertainty)
 
     @property
     def run_tag(self) -> str:
         start = "" if self.variant is not None or self.start_plan == "4dro" \
             else f"-from-{self.start_plan}"
+        error = f"-{self.uncertainty}" if self.uncertainty else ""
         return ((self.tag or self.predictor) + start
-                + model_suffix(self.motion, self.timing, self.ipao_clock))
+                + model_suffix(self.motion, self.timing, self.ipao_clock) + error)
+
+    @property
+    def model_errors(self) -> tuple[str, ...]:
+        """The error scenarios IPAO's controller averages its objective over (besides the
+        nominal dose): its variant's ``model_errors``, canonical names."""
+        if self.variant is None or not self.variant.model_errors:
+            return ()
+        from ..dose.uncertainty import scenario_list
+        return tuple(s.name for s in scenario_list(self.variant.model_errors))
 
     @property
     def ipao_start(self) -> str:
@@ -202,10 +213,17 @@ def load_context(spec: RunSpec) -> WorkerContext:
         plan_spots[m] = p.spots  # None: every spot; else the filtered plan's spot set
     # the signal length depends on every stored plan, not on the methods asked for, so that
     # every run on this file draws the very same scenarios
+    # (not 4dro-robust, made after the study: a stored one must not change the study's draws;
+    # the cover is twice the longest plan plus 30 s, which 4dro-robust fits, checked below)
     stored = [(p.weights, p.spots) for p in (read_plan(spec.spot_file, m, data.n_spots)
                                              for m in list_plans(spec.spot_file)
-                                             if m in METHODS + EXTRA_PLANS)]
+                                             if m in METHODS + ("imported",))]
     cover = scenario_cover_ms(data.spots, stored, cfg.timing)
+    for m in spec.methods:
+        need = scenario_cover_ms(data.spots, [(plans[m], plan_spots[m])], cfg.timing)
+        if np.any((need - 30000.0) / 2.0 > cover - 30000.0):
+            raise IpaoError(f"{spec.spot_file}: plan '{m}' takes longer to deliver than the "
+                            "breathing signal the study's plans sample")
     sampler = CycleSampler(data.mean_period_s, data.sd_period_s, cfg.breathing, spec.seed, data.name)
     ctx = WorkerContext(cfg, data, stack, plans, plan_spots, cover, sampler,
                         ObjectiveSet.from_spot_data(cfg, data),
@@ -251,6 +269,47 @@ def _beyond_models(spec: RunSpec, ctx: WorkerContext) -> tuple:
     return _MODELS[1]
 
 
+#: The true (perturbed) dose of the last uncertainty scenario this process delivered on.
+_TRUTH: tuple[tuple, PhaseStack] | None = None
+#: IPAO's expectation model of the last variant with model errors: (stack, objective).
+_MODEL: tuple[tuple, tuple] | None = None
+
+
+def _truth_stack(spec: RunSpec) -> PhaseStack | None:
+    """The dose the patient receives under ``spec.uncertainty`` (None: the nominal)."""
+    global _TRUTH
+    if not spec.uncertainty:
+        return None
+    key = (spec.spot_file, spec.uncertainty)
+    if _TRUTH is not None and _TRUTH[0] == key:
+        return _TRUTH[1]
+    _TRUTH = None  # free the last one before reading the next
+    from ..core.store import read_uncertainty_dose
+    _TRUTH = (key, PhaseStack(read_uncertainty_dose(spec.spot_file, spec.uncertainty)[1]))
+    return _TRUTH[1]
+
+
+def _ipao_model(spec: RunSpec, ctx: WorkerContext) -> tuple[PhaseStack, ObjectiveSet]:
+    """IPAO's dose model and objective: the nominal stack and the plan's objective, or, for a
+    variant with ``model_errors``, the nominal and those scenarios' rows stacked with the mean
+    of the objective over them (docs/method.md §8.4)."""
+    global _MODEL
+    errors = spec.model_errors
+    if not errors:
+        return ctx.stack, ctx.objset
+    key = (spec.spot_file, errors)
+    if _MODEL is not None and _MODEL[0] == key:
+        return _MODEL[1]
+    _MODEL = None
+    from ..core.store import read_uncertainty_dose
+    stacks = [ctx.stack] + [PhaseStack(read_uncertainty_dose(spec.spot_file, e)[1])
+                            for e in errors]
+    model = PhaseStack.scenarios_stacked(stacks)
+    del stacks
+    _MODEL = (key, (model, ctx.objset.expectation(1 + len(errors))))
+    return _MODEL[1]
+
+
 def _warm_up_layer_solver(ctx: WorkerContext) -> None:
     """Compile the layer solver's numba kernels before any timed solve.
 
@@ -278,6 +337,12 @@ def evaluate_chunk(task: tuple[RunSpec, tuple[int, ...]]) -> dict[str, np.ndarra
     ctx = load_context(spec)
     data, stack, cfg = ctx.data, ctx.stack, ctx.cfg
     source, timing_sampler, stack, extra = _beyond_models(spec, ctx)
+    # under a setup / range error every plan is delivered on the perturbed dose (the truth);
+    # IPAO's controller keeps planning on its model (the nominal dose, or its expectation)
+    truth = _truth_stack(spec)
+    delivered_on = stack if truth is None else truth
+    model_stack, model_objset = _ipao_model(spec, ctx) if "ipao" in spec.methods else (stack, ctx.objset)
+    ipao_truth = truth if truth is not None else (None if model_stack is stack else stack)
     if spec.variant is None:
         predictor = Predictor(spec.predictor, data.mean_period_s)
     else:
@@ -301,8 +366,8 @@ def evaluate_chunk(task: tuple[RunSpec, tuple[int, ...]]) -> dict[str, np.ndarra
                     settings = variant_settings(settings, spec.variant, cfg, data.mean_period_s)
                 if spec.ipao_clock != "nominal":
                     settings = dataclasses.replace(settings, clock=spec.ipao_clock)
-                dl = run_ipao(stack, data.spots, ctx.objset, ctx.plans[method], scen,
-                              cfg.timing, settings, ctx.plan_spots[method], true)
+                dl = run_ipao(model_stack, data.spots, model_objset, ctx.plans[method], scen,
+                              cfg.timing, settings, ctx.plan_spots[method], true, ipao_truth)
                 lay = dl.layers
                 for k in LAYER_COLUMNS:
                     layers.setdefault(k, []).append(lay[k])
@@ -311,7 +376,7 @@ def evaluate_chunk(task: tuple[RunSpec, tuple[int, ...]]) -> dict[str, np.ndarra
                 timings.setdefault("layer", []).append(lay["layer"])
                 timings.setdefault("solve_ms", []).append(lay["solve_ms"])
             else:
-                dl = replay(stack, data.spots, ctx.plans[method], scen, cfg.timing,
+                dl = replay(delivered_on, data.spots, ctx.plans[method], scen, cfg.timing,
                             ctx.plan_spots[method], true)
             met = scenario_metrics(dl.dose, data.rois, data.voxel_volume)
             rows["scenario"].append(index)
@@ -329,7 +394,7 @@ def evaluate_chunk(task: tuple[RunSpec, tuple[int, ...]]) -> dict[str, np.ndarra
                 for k, v in _irregular_columns(scen).items():
                     cycles.setdefault(k, []).append(v)
     out = {f"row_{k}": np.asarray(v) for k, v in rows.items()}
-    out["row_method"] = np.asarray(rows["method"], dtype="U8")
+    out["row_method"] = np.asarray(rows["method"], dtype="U16")  # 4dro-robust: 11
     out["dvh"] = np.asarray(dvhs, dtype=np.float64)
     for prefix, table in (("layer_", layers), ("timing_", timings), ("cycle_", cycles)):
         for k, v in table.items():
@@ -497,7 +562,8 @@ def evaluate_file(spot_file: str | Path, out_dir: str | Path, methods: tuple[str
                   ipao_budget: str = "study", ablation: str | None = None,
                   ablations_file: str | Path | None = None, motion: str = "study",
                   timing: str = "nominal", ipao_clock: str = "nominal",
-                  motion_trace: str | Path | None = None, ipao_start: str = "4dro") -> dict:
+                  motion_trace: str | Path | None = None, ipao_start: str = "4dro",
+                  uncertainty: str = "") -> dict:
     """Evaluate ``methods`` on the nominal and ``n_scenarios`` sampled scenarios.
 
     With ``ablation`` (a name in ``ablations_file``, default data/ablations.toml) only IPAO
@@ -505,7 +571,10 @@ def evaluate_file(spot_file: str | Path, out_dir: str | Path, methods: tuple[str
     ``motion``, ``timing``, ``ipao_clock`` and ``motion_trace``: the models beyond the study
     (docs/method.md §3.7, §5.1); the defaults are the study's. ``ipao_start``: the stored
     plan IPAO starts from (``4dro``, or e.g. ``imported``: a planning system's plan); the
-    files of a start other than 4DRO carry ``-from-<plan>`` in their name.
+    files of a start other than 4DRO carry ``-from-<plan>`` in their name. ``uncertainty``:
+    one setup / range error scenario (:mod:`ipao.dose.uncertainty`; its perturbed dose stored
+    by ``ipao generate --uncertainty``) every plan is delivered on while IPAO's controller
+    plans on its model; the files carry ``-<scenario>`` in their name.
 
     Returns a summary dict (files written, scenarios per second, ...). Raises
     :class:`IpaoError` for bad options, a missing plan, or an existing run with other settings
@@ -538,12 +607,15 @@ def evaluate_file(spot_file: str | Path, out_dir: str | Path, methods: tuple[str
     if n_scenarios < 1:
         raise IpaoError(f"--scenarios must be >= 1, got {n_scenarios}")
     meta = read_spot_data(spot_file, matrices=False)
+    error_manifest = _uncertainty_manifest(spot_file, uncertainty, variant, motion)
+    uncertainty = error_manifest.get("uncertainty", {}).get("scenario", "")
     beyond = _beyond_manifest(spot_file, meta, cfg, motion, timing, ipao_clock, motion_trace,
                               n_scenarios)
     spec = RunSpec(spot_file, config_file, tuple(methods), predictor, n_scenarios,
                    cfg.seeds.evaluation, ipao_solver, ipao_budget, variant, ablation or "",
                    motion, timing, ipao_clock, str(motion_trace or ""),
-                   float(beyond.get("motion", {}).get("motion_cm", 0.0)), str(ipao_start))
+                   float(beyond.get("motion", {}).get("motion_cm", 0.0)), str(ipao_start),
+                   str(uncertainty))
     digests = _plan_digest(spot_file, methods, meta.n_spots, cfg.min_spot_weight_mu, spec.ipao_start)
     _check_signal_length(spot_file, meta, cfg)
     out_dir = Path(out_dir)
@@ -554,7 +626,11 @@ def evaluate_file(spot_file: str | Path, out_dir: str | Path, methods: tuple[str
                 "chunk": CHUNK, "ipao_solver": ipao_solver, "ipao_budget": ipao_budget,
                 "ipao_source": source_fingerprint()}
     if variant is not None:
-        manifest["ablation"] = {"name": ablation, **dataclasses.asdict(variant)}
+        # a key at its default is left out, so a run made before the key existed stays valid
+        manifest["ablation"] = {"name": ablation, **{
+            k: v for k, v in dataclasses.asdict(variant).items()
+            if not (k == "model_errors" and not v)}}
+    manifest.update(error_manifest)
     manifest.update(beyond)  # nothing for the study's models: their manifest is unchanged
     if spec.start_plan != "4dro":
         manifest["ipao_start"] = spec.start_plan
@@ -621,6 +697,38 @@ def _beyond_manifest(spot_file: str, meta, cfg: ExperimentConfig, motion: str, t
         out["timing"] = {"model": "uncertain", **dataclasses.asdict(cfg.timing_uncertainty),
                          "nominal_energy_switch_ms": cfg.timing.energy_switch_ms,
                          "ipao_clock": ipao_clock}
+    return out
+
+
+def _uncertainty_manifest(spot_file: str, uncertainty: str, variant, motion: str) -> dict:
+    """Check ``--uncertainty`` and a variant's ``model_errors`` against the stored perturbed
+    dose; the manifest entries that record them (none without either). One-line errors."""
+    from ..core.errors import ConfigError
+    from ..core.store import read_uncertainty_dose, uncertainty_attrs
+    from ..dose.uncertainty import parse_scenario, scenario_list
+
+    out: dict = {}
+    try:
+        scen = parse_scenario(uncertainty) if uncertainty else None
+        errors = scenario_list(variant.model_errors) if variant is not None and variant.model_errors else []
+    except ConfigError as exc:
+        raise IpaoError(str(exc)) from None
+    if (scen is not None or errors) and motion != "study":
+        raise IpaoError("--uncertainty and a controller with model errors run with the study's "
+                        "breathing (--motion study)")
+
+    def stored(name: str) -> dict:
+        attrs = uncertainty_attrs(spot_file, name)
+        if attrs is None:
+            read_uncertainty_dose(spot_file, name)  # its one-line error names the fix
+        return {"scenario": name, "created_utc": str(attrs.get("created_utc", "")),
+                "setup_shift_cm": [float(v) for v in np.atleast_1d(attrs["setup_shift_cm"])],
+                "range_error": float(attrs["range_error"])}
+
+    if scen is not None and not scen.is_nominal:
+        out["uncertainty"] = stored(scen.name)
+    if errors:
+        out["model_errors"] = [stored(e.name) for e in errors]
     return out
 
 

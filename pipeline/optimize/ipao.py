@@ -184,7 +184,8 @@ class IpaoSettings:
 
 def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
              scenario: BreathingScenario, timing: DeliveryTimeModel, settings: IpaoSettings,
-             plan_spots: np.ndarray | None = None, true: SpotTiming | None = None) -> Delivery:
+             plan_spots: np.ndarray | None = None, true: SpotTiming | None = None,
+             truth: PhaseStack | None = None) -> Delivery:
     """Deliver with per-layer re-optimization (the IPAO receding-horizon controller).
 
     At each re-optimization point (after the last spot of a layer, before the next) the
@@ -216,6 +217,13 @@ def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
         The scenario's true delivery timing of every spot of ``spots`` (docs/method.md §5.1):
         the layers are delivered at these times; the controller plans with the nominal model
         (``settings.clock``). Default: the nominal model is the truth.
+    truth : PhaseStack, optional
+        The dose the patient really receives (a setup or range error, :mod:`ipao.dose.
+        uncertainty`; same spots and phases, ``truth.n_vox`` rows): the returned dose is the
+        delivered weights in the true phases through it, while the controller plans and counts
+        what it has delivered through ``stack``, its model, as it would in a clinic. ``stack``
+        may then hold several scenarios' rows for an objective over them (:meth:`PhaseStack.
+        scenarios_stacked`). Default: the model is the truth (the study's controller, bit for bit).
     """
     if plan_spots is not None:
         # run on the plan's spots, then put the record back on the grid
@@ -223,7 +231,7 @@ def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
         sub = SpotTable(spots.field[g], spots.layer[g], spots.energy_mev[g], spots.y_cm[g],
                         spots.z_cm[g])
         dl = _run(stack, sub, objset, np.asarray(planned, dtype=np.float64)[g], scenario,
-                  timing, settings, g, None if true is None else true.take(g))
+                  timing, settings, g, None if true is None else true.take(g), truth)
         n = spots.field.size
         w = np.zeros(n)
         w[g] = dl.weights
@@ -233,21 +241,24 @@ def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
         ph[g] = dl.phases
         return Delivery(dl.dose, w, start, ph, dl.field_duration_ms, dl.layers)
     return _run(stack, spots, objset, planned, scenario, timing, settings,
-                np.arange(spots.field.size), true)
+                np.arange(spots.field.size), true, truth)
 
 
 def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
          scenario: BreathingScenario, timing: DeliveryTimeModel, settings: IpaoSettings,
-         g: np.ndarray, true: SpotTiming | None = None) -> Delivery:
+         g: np.ndarray, true: SpotTiming | None = None,
+         truth: PhaseStack | None = None) -> Delivery:
     """:func:`run_ipao` on the delivered spots ``spots``; ``g`` maps their index to the
-    stack's columns (the identity without spot filtering); ``true`` their true timing."""
+    stack's columns (the identity without spot filtering); ``true`` their true timing;
+    ``truth`` the dose the patient receives (None: ``stack``)."""
     scale = None if true is None else true.alpha_scale
     predictor = settings.predictor
     x = np.array(planned, dtype=np.float64)
     n = x.size
     start = np.zeros(n)
     phases = np.zeros(n, dtype=np.int8)
-    delivered = np.zeros(stack.n_vox)
+    delivered = np.zeros(stack.n_vox)  # what the controller believes it has delivered
+    received = None if truth is None else np.zeros(truth.n_vox)  # what the patient received
     slices = layer_slices(spots.layer)
     field_end = np.zeros(spots.n_fields)
     rec = {k: [] for k in ("layer", "objective", "iterations", "predicted_correct",
@@ -354,6 +365,8 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
         start[sl] = _times_from(spots, x, idx, t_next, timing, true)
         phases[sl] = scenario.phase_at(spots.field[sl], start[sl])
         stack.dose(phases[sl], x[sl], spots=g[idx], out=delivered)
+        if received is not None:
+            truth.dose(phases[sl], x[sl], spots=g[idx], out=received)
         if replan:
             rec["layer"].append(int(spots.layer[sl.start]))  # the grid's layer index
             rec["objective"].append(res.objective)
@@ -381,7 +394,7 @@ def _run(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
                 t_next_planned = end_last + float(transition_ms(
                     spots.y_cm[last:last + 2], spots.z_cm[last:last + 2], [True], timing)[0])
     layers = {k: np.asarray(v) for k, v in rec.items()}
-    return Delivery(delivered, x, start, phases, field_end_ms(start, x, spots.field, timing, true),
+    return Delivery(delivered if received is None else received, x, start, phases, field_end_ms(start, x, spots.field, timing, true),
                     layers)
 
 

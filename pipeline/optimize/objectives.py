@@ -17,6 +17,7 @@ The chain rule through the dose-influence matrices is *not* here: it lives once,
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -171,6 +172,23 @@ class ObjectiveSet:
         """Only the robust (``True``) or the non-robust (``False``) terms; ``None``: all."""
         keep = [i for i, t in enumerate(self.terms) if robust is None or t.robust == robust]
         return ObjectiveSet([self.terms[i] for i in keep], self.n_vox, self.offsets[keep])
+
+    def expectation(self, n_scenarios: int) -> ObjectiveSet:
+        """The mean of this objective over ``n_scenarios`` dose vectors laid end to end
+        (rows ``k * n_vox ..`` are scenario k's, as :meth:`ipao.dose.products.PhaseStack.
+        scenarios_stacked` gives them): every term repeated once per scenario on that
+        scenario's rows with its coefficients divided by the count. Its value, gradient and
+        Hessian on the stacked dose are those of ``mean_k f(d_k)``; with one scenario it is this
+        objective."""
+        k_all = int(n_scenarios)
+        if k_all < 1:
+            raise ValueError("n_scenarios must be >= 1")
+        if k_all == 1:
+            return self
+        terms = [dataclasses.replace(t, rows=t.rows + k * self.n_vox, coef=t.coef / k_all)
+                 for k in range(k_all) for t in self.terms]
+        offsets = np.concatenate([self.offsets / k_all] * k_all)
+        return ObjectiveSet(terms, k_all * self.n_vox, offsets)
 
     def restrict(self, rows: np.ndarray, d_full: np.ndarray) -> ObjectiveSet:
         """The same objective on the sub-vector ``d_full[rows]`` with the rest held fixed.

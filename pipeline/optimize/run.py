@@ -27,6 +27,8 @@ from ..core.store import (
     plan_file,
     read_plan,
     read_spot_data,
+    read_uncertainty_dose,
+    uncertainty_attrs,
     write_plan,
 )
 from ..dose.generate import d2_gy
@@ -241,41 +243,8 @@ def optimize_file(path: str | Path, methods: str | Iterable[str] = "all",
                                           "at_bound": at_bound_fraction(x_fd, lower,
                                                                         stored.spots)}
         else:
-            total = bud.fourdro_iterations if not bud.converge else None
-            bar = _bar(progress, total, f"{data.name} 4DRO")
-            res: FourDROResult = fourdro(stack, objset, data.reference_phase, lower,
-                                         uniform_start(stack, data, cfg), bud,
-                                         on_iter=(lambda x, f: bar.update(1)) if bar else None,
-                                         robust_rows=rr, filtering=cfg.filtering)
-            if bar:
-                bar.close()
-            plan_spots = res.spots
-            x_fd = check_weights(res.x, cfg, "4dro", plan_spots)
-            solver = "L-BFGS-B (scipy) on log-sum-exp smoothed minimax, temperature continuation"
-            attrs = _base_attrs("4dro", cfg, bud, res.wall_s, res.iterations, solver,
-                                res.objective)
-            attrs["formulation"] = ("min max_s R(P^s x) + N(P^ref x), max -> log-sum-exp with "
-                                    "mu = eps * max_s R_s, eps continuation")
-            attrs["start"] = "uniform weight, mean CTV dose of the reference phase = prescription"
-            attrs["reference_phase"] = int(data.reference_phase)
-            attrs["final_certificate"] = float(res.stage_certificate[-1]) \
-                if res.stage_certificate.size else float("nan")
-            at_bound = at_bound_fraction(x_fd, lower, plan_spots)
-            attrs.update(_spot_attrs(cfg, n_grid, plan_spots, at_bound))
-            arrays = {"objective_history": res.history, "smooth_history": res.smooth_history,
-                      "robust_per_phase": res.robust_per_phase, "stage_eps": res.stage_eps,
-                      "stage_iterations": res.stage_iterations,
-                      "stage_certificate": res.stage_certificate}
-            if plan_spots is not None:
-                attrs["filter_below_threshold_first"] = float(res.below_threshold_first)
-                arrays["filter_removed"] = res.filter_removed
-            write_plan(path, Plan(fourdro_name, x_fd, attrs, arrays, plan_spots))
-            summary["methods"]["4dro"] = {"objective": res.objective, "wall_s": res.wall_s,
-                                          "iterations": res.iterations, "reused": False,
-                                          "solver": solver, "at_bound": at_bound}
-            if plan_spots is not None:
-                summary["methods"]["4dro"]["below_threshold_first"] = res.below_threshold_first
-                summary["methods"]["4dro"]["filter_removed"] = res.filter_removed.tolist()
+            x_fd, plan_spots, summary["methods"]["4dro"] = _run_fourdro(
+                path, fourdro_name, stack, objset, data, cfg, bud, rr, progress)
         plans["4dro"] = x_fd
     summary["spots"] = {"grid": n_grid, "plan": n_grid if plan_spots is None
                         else int(plan_spots.size), "filtering": bool(cfg.filtering.enabled)}
@@ -344,3 +313,109 @@ def _spot_attrs(cfg: ExperimentConfig, n_grid: int, spots: np.ndarray | None,
             "filter_threshold_mu": float(cfg.filtering.threshold_mu),
             "filter_checkpoints": np.asarray(cfg.filtering.checkpoints, dtype=np.int64),
             "at_bound_fraction": float(at_bound)}
+
+
+def _run_fourdro(path: Path, name: str, stack: PhaseStack, objset: ObjectiveSet, data: SpotData,
+                 cfg: ExperimentConfig, bud: Budget, rr: RobustRows, progress: bool,
+                 extra_attrs: dict | None = None, start_stack: PhaseStack | None = None):
+    """Run 4DRO over every scenario of ``stack`` (the 10 phases; for ``4dro-robust`` also the
+    error scenarios' phases after them) and store the plan as ``name``; returns ``(weights,
+    plan spots, summary entry)``. The uniform start is taken on ``start_stack`` (default
+    ``stack``), the nominal phases."""
+    lower = cfg.min_spot_weight_mu
+    total = bud.fourdro_iterations if not bud.converge else None
+    bar = _bar(progress, total, f"{data.name} {name.upper()}")
+    res: FourDROResult = fourdro(stack, objset, data.reference_phase, lower,
+                                 uniform_start(start_stack or stack, data, cfg), bud,
+                                 on_iter=(lambda x, f: bar.update(1)) if bar else None,
+                                 robust_rows=rr, filtering=cfg.filtering)
+    if bar:
+        bar.close()
+    plan_spots = res.spots
+    x_fd = check_weights(res.x, cfg, name, plan_spots)
+    solver = "L-BFGS-B (scipy) on log-sum-exp smoothed minimax, temperature continuation"
+    attrs = _base_attrs(name, cfg, bud, res.wall_s, res.iterations, solver, res.objective)
+    attrs["formulation"] = ("min max_s R(P^s x) + N(P^ref x), max -> log-sum-exp with "
+                            "mu = eps * max_s R_s, eps continuation")
+    attrs["start"] = "uniform weight, mean CTV dose of the reference phase = prescription"
+    attrs["reference_phase"] = int(data.reference_phase)
+    attrs["final_certificate"] = float(res.stage_certificate[-1]) \
+        if res.stage_certificate.size else float("nan")
+    at_bound = at_bound_fraction(x_fd, lower, plan_spots)
+    attrs.update(_spot_attrs(cfg, data.n_spots, plan_spots, at_bound))
+    attrs.update(extra_attrs or {})
+    arrays = {"objective_history": res.history, "smooth_history": res.smooth_history,
+              "robust_per_phase": res.robust_per_phase, "stage_eps": res.stage_eps,
+              "stage_iterations": res.stage_iterations,
+              "stage_certificate": res.stage_certificate}
+    if plan_spots is not None:
+        attrs["filter_below_threshold_first"] = float(res.below_threshold_first)
+        arrays["filter_removed"] = res.filter_removed
+    write_plan(path, Plan(name, x_fd, attrs, arrays, plan_spots))
+    entry = {"objective": res.objective, "wall_s": res.wall_s, "iterations": res.iterations,
+             "reused": False, "solver": solver, "at_bound": at_bound}
+    if plan_spots is not None:
+        entry["below_threshold_first"] = res.below_threshold_first
+        entry["filter_removed"] = res.filter_removed.tolist()
+    return x_fd, plan_spots, entry
+
+
+#: The error scenarios and breathing phases ``4dro-robust`` is robust to by default: the usual
+#: lung set on the end-inhale and end-exhale phases, beside the 10 nominal phases (all 10 phases
+#: of 8 error scenarios would hold 9 spot files in memory: 17 GB for P101, more than a
+#: 24 GB workstation can optimize on; docs/method.md §7.6).
+ROBUST_ERRORS = "lung"
+ROBUST_PHASES = (0, 5)
+
+
+def optimize_fourdro_robust(path: str | Path, budget: str = "default",
+                            experiment_cfg: ExperimentConfig | None = None, progress: bool = True,
+                            errors: str = ROBUST_ERRORS,
+                            phases: tuple[int, ...] = ROBUST_PHASES) -> dict:
+    """The clinical start (issue 36 item 3): 4DRO robust to the breathing phases and to setup
+    and range errors together, the worst case over the 10 nominal phases and the phases
+    ``phases`` of every error scenario of ``errors`` (their perturbed dose stored by ``ipao
+    generate --uncertainty``), with 4DRO's spot filtering; stored as plan ``4dro-robust``.
+
+    Returns a summary like :func:`optimize_file`'s (``methods["4dro-robust"]``).
+    """
+    from ..core.config import load_experiment_config
+    from ..core.errors import ConfigError
+    from ..core.schema import N_PHASES
+    from ..dose.uncertainty import scenario_list
+
+    cfg = load_experiment_config() if experiment_cfg is None else experiment_cfg
+    try:
+        scen = scenario_list(errors)
+    except ConfigError as exc:
+        raise IpaoError(str(exc)) from None
+    phases = tuple(sorted(set(int(p) for p in phases)))
+    if not phases or phases[0] < 0 or phases[-1] >= N_PHASES:
+        raise IpaoError(f"--robust-phases: phases 0-{N_PHASES - 1}, got {list(phases)}")
+    bud = Budget.from_config(budget, cfg)
+    path = Path(path)
+    check_plan_outputs(path, ["4dro"], "4dro-robust")
+    for e in scen:  # every scenario stored, before minutes of reading
+        if uncertainty_attrs(path, e.name) is None:
+            read_uncertainty_dose(path, e.name, phases)  # raises its one-line error
+    data = read_spot_data(path)
+    mats = list(data.dose_influence)
+    for e in scen:
+        mats.extend(read_uncertainty_dose(path, e.name, phases)[1])
+    data.dose_influence = []
+    stack = PhaseStack(mats)
+    del mats
+    nominal = PhaseStack([stack.phase_matrix(p) for p in range(N_PHASES)])
+    objset = ObjectiveSet.from_spot_data(cfg, data)
+    rr = RobustRows(stack, objset)
+    extra = {"robust_errors": ",".join(e.name for e in scen),
+             "robust_phases": ",".join(str(p) for p in phases),
+             "robust_scenarios": int(stack.n_phases),
+             "robust_formulation": "worst case of the robust terms over the 10 nominal phases and "
+                                   "each error scenario's phases robust_phases"}
+    x, spots, entry = _run_fourdro(path, "4dro-robust", stack, objset, data, cfg, bud, rr,
+                                   progress, extra, start_stack=nominal)
+    return {"methods": {"4dro-robust": entry}, "budget": bud.kind, "config_hash": config_hash(cfg),
+            "term_names": objset.names,
+            "spots": {"grid": data.n_spots, "plan": data.n_spots if spots is None else int(spots.size),
+                      "filtering": bool(cfg.filtering.enabled)}, **extra}

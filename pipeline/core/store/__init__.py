@@ -1,7 +1,7 @@
 """The HDF5 spot-data layout, in one place (documented for other tools in docs/data-format.md).
 
 Everything that reads or writes ``data/<phantom>.h5`` goes through this package; import from
-``ipao.core.store``, its one public surface. Three rooms:
+``ipao.core.store``, its one public surface. Four rooms:
 
 * :mod:`.spot_data`: the spot-data file: :class:`SpotData`, :func:`write_spot_data`,
   :func:`read_spot_data`, :func:`validate_spot_data`, the extra-amplitude phases
@@ -9,6 +9,9 @@ Everything that reads or writes ``data/<phantom>.h5`` goes through this package;
 * :mod:`.plans`: plans in sidecar files ``data/<phantom>.plans/<method>.h5``: :class:`Plan`,
   :func:`plans_dir`, :func:`plan_file`, :func:`write_plan`, :func:`read_plan`,
   :func:`list_plans` and the check that a plan belongs to its spot file.
+* :mod:`.uncertainty`: perturbed dose (setup and range errors) in sidecar files
+  ``data/<phantom>.uncertainty/<scenario>.h5``: :func:`write_uncertainty_dose`,
+  :func:`read_uncertainty_dose`, :func:`list_uncertainty`.
 * :mod:`.typed`: the typed HDF5 reader (:func:`typed_value`, :func:`typed_attr`,
   :func:`open_h5`) both files are read through.
 
@@ -46,8 +49,22 @@ from .spot_data import (
     write_spot_data,
 )
 from .typed import open_h5, typed_attr, typed_value
+from .uncertainty import (
+    list_uncertainty,
+    read_uncertainty_dose,
+    uncertainty_attrs,
+    uncertainty_dir,
+    uncertainty_file,
+    write_uncertainty_dose,
+)
 
 __all__ = [
+    "list_uncertainty",
+    "read_uncertainty_dose",
+    "uncertainty_attrs",
+    "uncertainty_dir",
+    "uncertainty_file",
+    "write_uncertainty_dose",
     "EXTRA_DOSE_GROUP",
     "FORMAT_NAME",
     "MAX_EXTRA_AMPLITUDES",

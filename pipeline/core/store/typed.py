@@ -148,8 +148,11 @@ def _plain_attr(value):
 
 
 @contextlib.contextmanager
-def open_h5(path: str | Path) -> Iterator[h5py.File]:
-    """Open an ipao spot-data file for reading, with one-line errors for the usual failures."""
+def open_h5(path: str | Path, format_name: str = FORMAT_NAME, schema_version: int = SCHEMA_VERSION,
+            what: str = "spot-data") -> Iterator[h5py.File]:
+    """Open an ipao spot-data file (or another ipao file: its ``format_name``, newest
+    ``schema_version`` and ``what`` for the messages) for reading, with one-line errors for the
+    usual failures."""
     path = Path(path)
     if not path.exists():
         raise StoreError(f"{path}: file not found")
@@ -164,15 +167,15 @@ def open_h5(path: str | Path) -> Iterator[h5py.File]:
         raise StoreError(f"{path}: {kind} ({str(exc).splitlines()[0][:120]})") from None
     try:
         fmt = _plain_attr(h5.attrs["format"]) if "format" in h5.attrs else None
-        if not isinstance(fmt, str) or fmt != FORMAT_NAME:
+        if not isinstance(fmt, str) or fmt != format_name:
             shown = fmt if isinstance(fmt, str | None) else _describe(fmt)
-            raise StoreError(f"{path}: not an ipao spot-data file (attribute 'format' is {shown!r})")
+            raise StoreError(f"{path}: not an ipao {what} file (attribute 'format' is {shown!r})")
         if "schema_version" not in h5.attrs:
             raise StoreError(f"{path}: missing or invalid schema_version attribute")
         version = typed_attr(h5, "schema_version", str(path), "/", "int", (), lo=1, hi=2**31)
-        if version > SCHEMA_VERSION:
+        if version > schema_version:
             raise StoreError(f"{path}: schema version {version} is newer than this ipao supports "
-                             f"({SCHEMA_VERSION}); upgrade ipao")
+                             f"({schema_version}); upgrade ipao")
         if version < 1:
             raise StoreError(f"{path}: missing or invalid schema_version attribute")
         yield h5
