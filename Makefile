@@ -29,8 +29,11 @@ DATA_ABLATION_PHANTOMS ?= P101
 
 BEYOND_PHANTOMS ?= P101 P111 P114
 BEYOND_SCENARIOS ?= 200
+# setup and range errors (issue 36): the error set, breathing scenarios per error scenario
+BEYOND_UNCERTAINTY ?= lung
+BEYOND_UNCERTAINTY_SCENARIOS ?= 50
 
-.PHONY: all install test test-all reproduce reproduce-quick ablations beyond beyond-quick bench bench-dicom dicom-roundtrip plan-roundtrip mc-env lint clean help
+.PHONY: all install test test-all reproduce reproduce-quick ablations beyond beyond-quick beyond-uncertainty bench bench-dicom dicom-roundtrip plan-roundtrip mc-env lint clean help
 
 help:
 	@echo "make reproduce        run the whole study (generate, optimize, evaluate, report)"
@@ -40,7 +43,9 @@ help:
 	@echo "make ablations        the IPAO ablation study (data/ablations.toml; the predictor"
 	@echo "                      ablations on all 500 scenarios) -> results/ablations/"
 	@echo "make beyond           the study under irregular breathing and delivery-time uncertainty"
-	@echo "                      (existing data files, BEYOND_SCENARIOS) -> results/beyond/"
+	@echo "                      (existing data files, BEYOND_SCENARIOS), then under setup and range"
+	@echo "                      errors (BEYOND_UNCERTAINTY, BEYOND_UNCERTAINTY_SCENARIOS) -> results/beyond/"
+	@echo "make beyond-uncertainty  the setup and range error runs alone"
 	@echo "make bench            solver and replay benchmarks -> results/bench.json, then the"
 	@echo "                      clinical-size DICOM import -> results/bench_dicom.json"
 	@echo "make dicom-roundtrip  P101 -> DICOM -> ipao import, the study on both (20 scenarios)"
@@ -88,10 +93,16 @@ reproduce-quick: $(STAMP)
 
 beyond: $(STAMP)
 	$(BIN)/python -m ipao.beyond --phantoms $(BEYOND_PHANTOMS) --scenarios $(BEYOND_SCENARIOS) \
-		--workers $(WORKERS)
+		--workers $(WORKERS) --uncertainty "$(BEYOND_UNCERTAINTY)" \
+		--uncertainty-scenarios $(BEYOND_UNCERTAINTY_SCENARIOS)
+
+beyond-uncertainty: $(STAMP)
+	$(BIN)/python -m ipao.beyond --phantoms $(BEYOND_PHANTOMS) --workers $(WORKERS) --only-uncertainty \
+		--uncertainty "$(BEYOND_UNCERTAINTY)" --uncertainty-scenarios $(BEYOND_UNCERTAINTY_SCENARIOS)
 
 beyond-quick: $(STAMP)
-	$(BIN)/python -m ipao.beyond --phantoms tiny --scenarios 20 --workers $(WORKERS) --results results/quick
+	$(BIN)/python -m ipao.beyond --phantoms tiny --scenarios 20 --workers $(WORKERS) --results results/quick \
+		--uncertainty "z+3mm,range+3.5%,range-3.5%" --uncertainty-scenarios 10
 
 # make bench: the solver and replay sections, then the clinical-size DICOM import (~10 min;
 # make bench-dicom runs that alone, BENCH_DICOM=0 skips it)
@@ -130,6 +141,6 @@ lint: $(STAMP)
 	$(BIN)/ruff check pipeline cli tests
 
 clean:
-	rm -rf data/*.h5 data/.*.tmp data/dicom_roundtrip .pytest_cache .ruff_cache build *.egg-info results/tiny results/quick
+	rm -rf data/*.h5 data/*.uncertainty data/.*.tmp data/dicom_roundtrip .pytest_cache .ruff_cache build *.egg-info results/tiny results/quick
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
 	rm -rf $(VENV)

@@ -46,6 +46,68 @@ def plan_beyond_stages(phantoms: list[str], n_scenarios: int, workers: int, data
     return stages
 
 
+def plan_uncertainty_stages(phantoms: list[str], errors: str, n_scenarios: int, workers: int,
+                            data: Path, results: Path, families=None) -> list[Stage]:
+    """Setup and range errors (issue 36) per phantom: the perturbed dose of ``errors``, the
+    ``4dro-robust`` plan, then one ``ipao evaluate --uncertainty nominal,<errors>`` per family
+    of :data:`ipao.report.uncertainty.FAMILIES` into ``<results>/beyond/<phantom>/uncertainty/``
+    (its own folder: its nominal run has N scenarios of its own)."""
+    from .core.store import plan_file, uncertainty_file
+    from .dose.uncertainty import scenario_list
+    from .report.uncertainty import FAMILIES
+
+    exp = data_file("experiment.toml")
+    names = [e.name for e in scenario_list(errors)]
+    argv_errors = ",".join(names)
+    stages = []
+    for ph in phantoms:
+        h5 = data / f"{ph}.h5"
+        side = [uncertainty_file(h5, n) for n in names]
+        robust = plan_file(h5, "4dro-robust")
+        out = results / "beyond" / ph / "uncertainty"
+        stages.append(Stage(f"perturbed dose {ph}", "generate",
+                            ["generate", "--extend", str(h5), "--uncertainty", argv_errors, "--quiet"],
+                            [h5], side))
+        stages.append(Stage(f"optimize {ph} (4dro-robust)", "optimize",
+                            ["optimize", str(h5), "--method", "4dro-robust", "--robust-errors",
+                             argv_errors, "--budget", "study", "--config", str(exp),
+                             "--no-progress"], [h5, exp, *side], [robust]))
+        for fam in families or FAMILIES:
+            argv = ["evaluate", str(h5), "--uncertainty", "nominal," + argv_errors,
+                    "--scenarios", str(n_scenarios), "--workers", str(workers), "--out", str(out),
+                    "--force", "--quiet", "--config", str(exp)]
+            if fam.tag == "study":
+                argv += ["--methods", ",".join(fam.labels)]
+            elif fam.tag.startswith("study-from-"):
+                argv += ["--methods", "ipao", "--ipao-start", fam.tag[len("study-from-"):]]
+            else:
+                argv += ["--methods", f"ipao-{fam.tag}"]
+            stages.append(Stage(f"uncertainty {ph} ({fam.tag})", "evaluate", argv,
+                                [h5, exp, robust, *plan_files(h5), *side], [out]))
+    return stages
+
+
+def uncertainty_report(results: Path, phantoms: list[str], errors: str, n_scenarios: int) -> None:
+    """``<results>/beyond/uncertainty.csv`` and ``uncertainty.png`` over the phantoms."""
+    import pandas as pd
+
+    from .core.atomic import write_frame_atomic
+    from .core.provenance import git_commit
+    from .dose.uncertainty import scenario_list
+    from .report.uncertainty import uncertainty_figure, uncertainty_table
+
+    cfg = load_experiment_config(data_file("experiment.toml"))
+    scen = ["nominal"] + [e.name for e in scenario_list(errors)]
+    table = pd.concat([uncertainty_table(results / "beyond" / ph / "uncertainty", ph, scen,
+                                         cfg.prescription_gy) for ph in phantoms],
+                      ignore_index=True)
+    out = results / "beyond"
+    header = (f"ipao beyond uncertainty phantoms={','.join(phantoms)} errors={','.join(scen[1:])} "
+              f"scenarios={n_scenarios} seed={cfg.seeds.evaluation} git={git_commit()}")
+    write_frame_atomic(out / "uncertainty.csv", table.round(4), header)
+    uncertainty_figure(table, out / "uncertainty.png")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ipao.beyond", description=__doc__.splitlines()[0])
     ap.add_argument("--phantoms", nargs="+", default=["P101", "P111", "P114"])
@@ -53,14 +115,31 @@ def main(argv: list[str] | None = None) -> int:
                     help="sampled scenarios per phantom and model (the first N of the evaluation seed)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--force", action="store_true", help="re-run every stage")
+    ap.add_argument("--uncertainty", default="lung",
+                    help="setup / range error scenarios of the uncertainty runs (names or sets, as "
+                         "ipao generate --uncertainty); 'none' skips them")
+    ap.add_argument("--uncertainty-scenarios", type=int, default=50,
+                    help="breathing scenarios per error scenario and method family")
+    ap.add_argument("--only-uncertainty", action="store_true",
+                    help="run the uncertainty stages only (not the breathing models)")
     ap.add_argument("--data", type=Path, default=None,
                     help="the spot-data files (default: $IPAO_DATA or ./data)")
     ap.add_argument("--results", type=Path, default=Path("results"),
                     help="results root; this writes <results>/beyond/ (default results/)")
     args = ap.parse_args(argv)
-    if args.scenarios < 1 or args.workers < 1:
-        print("error: --scenarios and --workers must be >= 1", file=sys.stderr)
+    if args.scenarios < 1 or args.workers < 1 or args.uncertainty_scenarios < 1:
+        print("error: --scenarios, --uncertainty-scenarios and --workers must be >= 1",
+              file=sys.stderr)
         return 2
+    with_errors = args.uncertainty.strip().lower() != "none"
+    if with_errors:
+        from .core.errors import ConfigError
+        from .dose.uncertainty import scenario_list
+        try:
+            scenario_list(args.uncertainty)
+        except ConfigError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     data = (args.data or output_data_dir()).resolve()
     missing = [ph for ph in args.phantoms if not (data / f"{ph}.h5").is_file()]
     if missing:
@@ -78,7 +157,11 @@ def main(argv: list[str] | None = None) -> int:
                   f"generate --phantom {ph} --extra-amplitudes 1.15,1.3 --extend "
                   f"{data / f'{ph}.h5'}`)", file=sys.stderr, flush=True)
     results = args.results.resolve()
-    stages = plan_beyond_stages(args.phantoms, args.scenarios, args.workers, data, results)
+    stages = [] if args.only_uncertainty else plan_beyond_stages(
+        args.phantoms, args.scenarios, args.workers, data, results)
+    if with_errors:
+        stages += plan_uncertainty_stages(args.phantoms, args.uncertainty,
+                                          args.uncertainty_scenarios, args.workers, data, results)
     stamps = results / "beyond" / ".stamps"
     stamps.mkdir(parents=True, exist_ok=True)
     source = source_fingerprint()
@@ -93,12 +176,21 @@ def main(argv: list[str] | None = None) -> int:
     from .report.beyond import MODELS, beyond_figure, beyond_table
 
     cfg = load_experiment_config(data_file("experiment.toml"))
+    out = results / "beyond"
+    if with_errors:
+        try:
+            uncertainty_report(results, args.phantoms, args.uncertainty, args.uncertainty_scenarios)
+        except IpaoError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(f"table {out / 'uncertainty.csv'}, figure {out / 'uncertainty.png'}")
+    if args.only_uncertainty:
+        return 0
     try:
         table = beyond_table(results, cfg.prescription_gy, args.phantoms)
     except IpaoError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    out = results / "beyond"
     header = (f"ipao beyond phantoms={','.join(args.phantoms)} scenarios={args.scenarios} "
               f"seed={cfg.seeds.evaluation} git={git_commit()} models="
               + json.dumps({m.name: m.description for m in MODELS}))

@@ -409,7 +409,7 @@ def test_make_beyond_driver_end_to_end_on_tiny(tiny_planned, tmp_path, capsys):
 
     results = tmp_path / "results"
     assert main(["--phantoms", "tiny", "--scenarios", "3", "--workers", "1", "--data",
-                 str(tiny_planned.parent), "--results", str(results)]) == 0
+                 str(tiny_planned.parent), "--results", str(results), "--uncertainty", "none"]) == 0
     # the file has no extra-amplitude phases: the user is told, with the command that adds them
     assert "has no extra-amplitude phases" in capsys.readouterr().err
     table = pd.read_csv(results / "beyond" / "beyond.csv", comment="#")
@@ -438,7 +438,7 @@ def test_make_beyond_driver_end_to_end_on_tiny(tiny_planned, tmp_path, capsys):
     pd.testing.assert_frame_equal(a.drop(columns="model"), b.drop(columns="model"))
     # a second run with unchanged inputs skips every stage
     assert main(["--phantoms", "tiny", "--scenarios", "3", "--workers", "1", "--data",
-                 str(tiny_planned.parent), "--results", str(results)]) == 0
+                 str(tiny_planned.parent), "--results", str(results), "--uncertainty", "none"]) == 0
     assert all(s["status"].startswith("skipped")
                for s in json.loads((results / "beyond" / "run_info.json").read_text())["stages"])
 

@@ -26,6 +26,7 @@ from ..core.store import (
     check_plans_dir,
     plan_file,
     read_plan,
+    read_robust_stack,
     read_spot_data,
     read_uncertainty_dose,
     uncertainty_attrs,
@@ -398,13 +399,9 @@ def optimize_fourdro_robust(path: str | Path, budget: str = "default",
     for e in scen:  # every scenario stored, before minutes of reading
         if uncertainty_attrs(path, e.name) is None:
             read_uncertainty_dose(path, e.name, phases)  # raises its one-line error
-    data = read_spot_data(path)
-    mats = list(data.dose_influence)
-    for e in scen:
-        mats.extend(read_uncertainty_dose(path, e.name, phases)[1])
-    data.dose_influence = []
-    stack = PhaseStack(mats)
-    del mats
+    data = read_spot_data(path, matrices=False)
+    # one buffer for the nominal phases and the error scenarios' phases: the stack shares it
+    stack = PhaseStack(read_robust_stack(path, [e.name for e in scen], phases))
     nominal = PhaseStack([stack.phase_matrix(p) for p in range(N_PHASES)])
     objset = ObjectiveSet.from_spot_data(cfg, data)
     rr = RobustRows(stack, objset)

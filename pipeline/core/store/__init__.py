@@ -51,6 +51,7 @@ from .spot_data import (
 from .typed import open_h5, typed_attr, typed_value
 from .uncertainty import (
     list_uncertainty,
+    read_robust_stack,
     read_uncertainty_dose,
     uncertainty_attrs,
     uncertainty_dir,
@@ -60,6 +61,7 @@ from .uncertainty import (
 
 __all__ = [
     "list_uncertainty",
+    "read_robust_stack",
     "read_uncertainty_dose",
     "uncertainty_attrs",
     "uncertainty_dir",
