@@ -31,6 +31,11 @@ def import_dicom(
         help="An RT Ion Plan (PBS protons) on this 4DCT, or 'auto' for the one in the folder: "
              "its spots become the file's (no spot grid of ipao's) and its MU the start plan "
              "'imported' (ipao evaluate -m imported, --ipao-start imported)."),
+    uncertainty: str = typer.Option(
+        "", "--uncertainty", metavar="NAMES",
+        help="Also compute the dose of the same spots under setup and range errors (names or "
+             "sets as for ipao generate --uncertainty: x+3mm, range-3.5%, lung), one sidecar "
+             "each in <name>.uncertainty/, with the registration of this run."),
 ) -> None:
     """Import a patient's 4DCT: check the DICOM, map the ROIs, register the reference phase to
     every phase, build the plan geometry and the 10 dose matrices, write <name>.h5 (layout:
@@ -39,6 +44,10 @@ def import_dicom(
     from ipao.core.errors import IpaoError
     from ipao.dicom.spot_import import import_dicom as run
 
+    errors = []
+    if uncertainty.strip():
+        from ipao.dose.uncertainty import scenario_list
+        errors = scenario_list(uncertainty)  # one-line errors before any reading
     out = out if out is not None else output_data_dir()
     if out.exists() and not out.is_dir():
         raise IpaoError(f"{out}: --out must be a directory")
@@ -50,5 +59,5 @@ def import_dicom(
     # what was left out or chosen for the user is said even with --quiet
     _, report = run(dicom, patient, out, import_toml=config, calibration=calibration,
                     beam_model=bm, progress=progress, warn=lambda line: typer.echo(f"note: {line}"),
-                    rt_plan=plan)
+                    rt_plan=plan, errors=errors)
     typer.echo(report.format_report(registration=quiet))  # else the log has printed it

@@ -301,3 +301,26 @@ def test_sliding_lungs_registration_follows_the_tumour(files):
     prov = read_spot_data(files / "sliding" / "syn.h5").provenance
     assert prov["registration_sliding_lungs"] in (True, 1, "True", "1")
     assert "registration_lung_threshold_hu" in prov
+
+
+def test_import_computes_error_scenarios_with_its_registration(files):
+    """`ipao import --uncertainty`: the perturbed dose of the imported spots and rows, beside
+    the file, with the import's own registration; a lateral 3 mm shift changes the dose, the
+    rows and spots are the file's."""
+    from ipao.core.store import list_uncertainty, read_spot_data, read_uncertainty_dose
+    from ipao.dicom.spot_import import import_dicom
+    from ipao.dose import BeamModel
+    from ipao.dose.uncertainty import scenario_list
+
+    dicom = synth.write_case(files / "dicom", "flat")
+    path, _ = import_dicom(dicom, files / "patient.toml", files / "out",
+                           import_toml=files / "fast.toml",
+                           beam_model=BeamModel.from_toml(files / "machine.toml"),
+                           errors=scenario_list("z+3mm,range+3.5%"))
+    assert list_uncertainty(path) == ["range+3.5%", "z+3mm"]
+    nominal = read_spot_data(path).dose_influence
+    for name in ("z+3mm", "range+3.5%"):
+        attrs, mats = read_uncertainty_dose(path, name)
+        assert attrs["stage"] == "generate-uncertainty" and len(mats) == 10
+        assert mats[0].shape == nominal[0].shape
+        assert abs(mats[0] - nominal[0]).max() > 0.02 * nominal[0].max()

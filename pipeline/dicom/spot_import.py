@@ -225,13 +225,15 @@ def import_dose_rows(patient: ImportedPatient) -> tuple[np.ndarray, dict[str, np
 def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str | Path,
                  import_toml: str | Path | None = None, calibration: str | Path | None = None,
                  beam_model=None, progress=None, warn=None,
-                 rt_plan: str | Path | None = None) -> tuple[Path, ImportReport]:
+                 rt_plan: str | Path | None = None, errors=()) -> tuple[Path, ImportReport]:
     """Read, check, register, plan and compute; write ``<out_dir>/<name>.h5`` (module
     docstring). ``rt_plan``: an RT Ion Plan file (``"auto"``: the one in ``dicom_dir``) whose
     spots become the file's and whose MU its start plan ``imported``
     (:mod:`ipao.dicom.plan_import`), instead of ipao's spot grid. ``progress``: called with a line of text as the stages advance; ``warn``:
     called with each line about input left out or chosen for the user (degenerate contours,
-    phase-less series, phantom-only keys, range shifters; default: ``progress``)."""
+    phase-less series, phantom-only keys, range shifters; default: ``progress``). ``errors``:
+    setup / range error scenarios (:mod:`ipao.dose.uncertainty`) whose perturbed dose is
+    computed with this run's registration and stored beside the file (docs/data-format.md)."""
     from ..core.atomic import check_output_path
     from ..core.provenance import provenance
     from ..core.store import SpotData, write_spot_data
@@ -380,6 +382,12 @@ def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str |
     path = write_spot_data(out, data, phases=phases())
     if ion is not None:
         store_imported_plan(path, ion, plan_path)
+    if errors:
+        from ..dose.perturbed import write_perturbed
+        say(f"perturbed dose: {len(errors)} scenarios")
+        for r in write_perturbed(path, settings.name, patient, plan, voxel_index, bm, rsp,
+                                 DEFAULT_REL_CUTOFF, None, list(errors), progress=False):
+            say(r.line())
     report.path = Path(path)
     report.patient = patient
     report.file_bytes = Path(path).stat().st_size

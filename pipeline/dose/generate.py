@@ -487,8 +487,8 @@ def rebuild_for(spot_file: str | Path, beam_model=None) -> Rebuilt:
     prov = meta.provenance
     if prov.get("stage") == "import":
         raise IpaoError(f"{spot_file}: an imported patient is rebuilt from its DICOM, not from a "
-                        "phantom configuration (add error scenarios with `ipao import "
-                        "--uncertainty`)")
+                        "phantom configuration (compute its error scenarios with `ipao import "
+                        "... --uncertainty NAMES`)")
     try:
         cfg = load_phantom_config(str(prov.get("phantom", meta.name)))
     except IpaoError:

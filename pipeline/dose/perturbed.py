@@ -14,6 +14,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from ..model.motion import N_PHASES
 from .generate import phase_matrix, rebuild_for
 from .uncertainty import ErrorScenario
@@ -53,9 +55,7 @@ def generate_perturbed(spot_file: str | Path, scenarios: list[ErrorScenario], be
     -------
     list of PerturbedReport, one per scenario
     """
-    from ..core.progress import progress_bar as tqdm
-    from ..core.provenance import provenance
-    from ..core.store import uncertainty_attrs, uncertainty_file, write_uncertainty_dose
+    from ..core.store import uncertainty_attrs, uncertainty_file
 
     todo = [s for s in scenarios if force or uncertainty_attrs(spot_file, s.name) is None]
     out = [PerturbedReport(s.name, uncertainty_file(spot_file, s.name), 0.0, 0, 0, True)
@@ -63,30 +63,46 @@ def generate_perturbed(spot_file: str | Path, scenarios: list[ErrorScenario], be
     if not todo:
         return out
     rb = rebuild_for(spot_file, beam_model)
-    bar = tqdm(total=len(todo) * N_PHASES, desc=f"perturbed dose {rb.name}", unit="phase",
+    out += write_perturbed(spot_file, rb.name, rb.phantom, rb.plan, rb.voxel_index, rb.beam_model,
+                           rb.rsp, rb.rel_cutoff, rb.engine, todo, progress)
+    order = {s.name: i for i, s in enumerate(scenarios)}
+    return sorted(out, key=lambda r: order[r.scenario])
+
+
+def write_perturbed(spot_file: str | Path, name: str, patient, plan, voxel_index, beam_model,
+                    rsp: list, rel_cutoff: float, engine, scenarios: list[ErrorScenario],
+                    progress: bool = True) -> list[PerturbedReport]:
+    """Compute every scenario's 10 phases for a patient (a phantom, or an imported patient:
+    anything :func:`ipao.dose.generate.phase_matrix` takes) and its plan geometry, and store
+    them beside ``spot_file``, one sidecar per scenario (written as it is computed)."""
+    from ..core.progress import progress_bar as tqdm
+    from ..core.provenance import provenance
+    from ..core.store import write_uncertainty_dose
+
+    bar = tqdm(total=len(scenarios) * N_PHASES, desc=f"perturbed dose {name}", unit="phase",
                disable=not progress)
-    n_vox, n_spots = int(rb.voxel_index.size), int(rb.plan.n_spots)
-    for scen in todo:
+    n_vox, n_spots = int(np.asarray(voxel_index).size), int(plan.n_spots)
+    out = []
+    for scen in scenarios:
         t0 = time.perf_counter()
         nnz = [0]
 
         def phases(scen=scen, nnz=nnz):
             for s in range(N_PHASES):
-                mat = phase_matrix(rb.phantom, rb.plan, s, rb.voxel_index, rb.beam_model,
-                                   rsp=rb.rsp[s], rel_cutoff=rb.rel_cutoff, engine=rb.engine,
-                                   error=scen)
+                mat = phase_matrix(patient, plan, s, voxel_index, beam_model, rsp=rsp[s],
+                                   rel_cutoff=rel_cutoff, engine=engine, error=scen)
                 nnz[0] += int(mat.nnz)
                 bar.set_postfix(scenario=scen.name)
                 bar.update(1)
                 yield mat
                 del mat
 
-        attrs = {**scen.attrs(), **provenance(stage="generate-uncertainty", phantom=rb.name,
-                                              dose_engine=rb.engine, rel_cutoff=rb.rel_cutoff,
-                                              beam_model=str(getattr(rb.beam_model, "name", "")))}
+        attrs = {**scen.attrs(), **provenance(stage="generate-uncertainty", phantom=name,
+                                              dose_engine=str(getattr(engine, "name", engine)),
+                                              rel_cutoff=float(rel_cutoff),
+                                              beam_model=str(getattr(beam_model, "name", "")))}
         path = write_uncertainty_dose(spot_file, attrs, phases(), n_vox, n_spots)
         out.append(PerturbedReport(scen.name, path, time.perf_counter() - t0, nnz[0],
                                    path.stat().st_size, False))
     bar.close()
-    order = {s.name: i for i, s in enumerate(scenarios)}
-    return sorted(out, key=lambda r: order[r.scenario])
+    return out
