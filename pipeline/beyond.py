@@ -98,9 +98,19 @@ def uncertainty_report(results: Path, phantoms: list[str], errors: str, n_scenar
 
     cfg = load_experiment_config(data_file("experiment.toml"))
     scen = ["nominal"] + [e.name for e in scenario_list(errors)]
-    table = pd.concat([uncertainty_table(results / "beyond" / ph / "uncertainty", ph, scen,
-                                         cfg.prescription_gy) for ph in phantoms],
-                      ignore_index=True)
+    parts = []
+    for ph in phantoms:
+        folder = results / "beyond" / ph / "uncertainty"
+        # a phantom run on fewer error scenarios (disk: P114's are 5 GB each) is tabled on
+        # those it has, and said so
+        have = [s for s in scen if (folder / ("scenarios_study.csv" if s == "nominal" else
+                                              f"scenarios_study-{s}.csv")).exists()]
+        missing = [s for s in scen if s not in have]
+        if missing:
+            print(f"warning: {ph}: no uncertainty runs for {', '.join(missing)}; its table "
+                  "rows are the others'", file=sys.stderr)
+        parts.append(uncertainty_table(folder, ph, have or scen, cfg.prescription_gy))
+    table = pd.concat(parts, ignore_index=True)
     out = results / "beyond"
     header = (f"ipao beyond uncertainty phantoms={','.join(phantoms)} errors={','.join(scen[1:])} "
               f"scenarios={n_scenarios} seed={cfg.seeds.evaluation} git={git_commit()}")

@@ -290,11 +290,12 @@ def test_ablations_all_means_every_variant_this_run_does_not_run_already():
     from ipao.reproduce import resolve_ablations
     known = list(load_ablations())
     assert {"oracle", "adaptive-period", "trust-region"} <= set(known)
-    # the named method ipao-field (variant "field") is not an ablation: "all" leaves it out
-    assert "field" in known
-    assert resolve_ablations("all", known) == [n for n in known if n != "field"]
+    # the named methods ipao-field and ipao-model-range (variants "field", "model-range") are
+    # not ablations: "all" leaves them out
+    assert {"field", "model-range"} <= set(known)
+    assert resolve_ablations("all", known) == [n for n in known if n not in ("field", "model-range")]
     some = resolve_ablations("all", known, ("oracle",))
-    assert "oracle" not in some and "adaptive-period" in some and len(some) == len(known) - 2
+    assert "oracle" not in some and "adaptive-period" in some and len(some) == len(known) - 3
     assert resolve_ablations("oracle, trust-region", known, ("oracle",)) == ["oracle",
                                                                            "trust-region"]
 

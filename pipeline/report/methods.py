@@ -28,16 +28,18 @@ COLORS = {"4dro": "#4c72b0", "ipo": "#dd8452", "ipro": "#55a868", "ipao": "#c44e
           "imported": "#8c8c8c", "ipao-from-imported": "#e377c2"}
 
 AXIS_ORDER = ["study", "predictor", "horizon", "start plan", "rest-dose model", "timing",
-              "layer problem", "data", "other"]
+              "layer problem", "dose model", "data", "other"]
 AXIS_LABELS = {"study": "the study's IPAO (4DRO start, study predictor, next layer)",
                "predictor": "predictor", "horizon": "horizon", "start plan": "start plan",
                "rest-dose model": "rest-dose model (dose beyond the horizon, future cycles)",
                "timing": "timing (re-timing, first layer)",
                "layer problem": "layer problem (robust layer, trust region, iterations)",
+               "dose model": "dose model (the objective over setup / range error doses)",
                "data": "data (spot data or plans changed)", "other": "not in data/ablations.toml"}
 AXIS_COLORS = {"study": COLORS["ipao"], "predictor": COLORS["ipao-oracle"],
                "horizon": COLORS["ipao-field"], "start plan": "#55a868",
                "rest-dose model": "#dd8452", "timing": "#64b5cd", "layer problem": "#ccb974",
+               "dose model": "#9467bd",
                "data": "#4c72b0", "other": "#8c8c8c"}
 
 
