@@ -211,6 +211,7 @@ def test_4dro_robust_is_more_robust_than_4dro_on_its_own_scenarios(tiny_errors):
     assert np.all(plan.weights[plan.spots] >= CFG.min_spot_weight_mu)
 
 
+@pytest.mark.slow  # the whole driver: 4dro-robust and three families (about a minute on 2 cores)
 def test_make_beyond_uncertainty_on_tiny(tiny_errors, tmp_path):
     """The uncertainty stages of make beyond: perturbed dose kept (already stored), 4dro-robust,
     the three families, one table over them with a nominal, every error and a worst row per

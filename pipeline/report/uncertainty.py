@@ -38,7 +38,7 @@ FAMILIES = (
     Family("model-range", {"ipao": "ipao-model-range"}),
 )
 
-COLUMNS = ["phantom", "uncertainty", "method", "scenarios", "d98_p5", "d98_iqr", "d98_mean",
+COLUMNS = ["phantom", "uncertainty", "method", "scenarios", "n_errors", "d98_p5", "d98_iqr", "d98_mean",
            "d2_mean", "heart_d2_mean", "lung_d2_mean", "esophagus_d2_mean",
            "ipao_minus_ipro_d98_p5", "ipao_iqr_rel_ipro", "p5_advantage_left",
            "solve_ms_p50", "solve_ms_p99", "solve_ms_max", "over_window"]
@@ -56,7 +56,9 @@ def uncertainty_table(folder: str | Path, phantom: str, scenarios: list[str],
     """The table (% of the prescription; solve times ms) of one phantom's runs in ``folder``.
 
     ``scenarios``: ``nominal`` and the error scenarios' names, in the order of the rows. A
-    family with no runs in ``folder`` is left out (unless ``require_all``). On each IPAO row:
+    family with no runs in ``folder`` is left out, and one run on fewer error scenarios has rows
+    for those only (unless ``require_all``); a ``worst`` row's ``n_errors`` says over how many
+    error scenarios it is taken. On each IPAO row:
     its D98 p5 minus IPRO's in the same error scenario (points), its IQR over IPRO's, and
     ``p5_advantage_left``: that p5 difference over the nominal scenario's (1 = all of IPAO's
     advantage survives the error, 0 = none, < 0 = IPRO is better; NaN without a nominal
@@ -71,7 +73,10 @@ def uncertainty_table(folder: str | Path, phantom: str, scenarios: list[str],
                 (folder / f"scenarios_{_tag(fam, s)}.csv").exists() for s in scenarios):
             continue
         for scen in scenarios:
-            df = _read(folder / f"scenarios_{_tag(fam, scen)}.csv")
+            path = folder / f"scenarios_{_tag(fam, scen)}.csv"
+            if not require_all and not path.exists():
+                continue
+            df = _read(path)
             df = df[df["scenario"] >= 0]
             for method, label in fam.labels.items():
                 d = df[df["method"] == method]
@@ -121,7 +126,8 @@ def _worst_rows(table: pd.DataFrame) -> pd.DataFrame:
     out = []
     for (ph, method), d in errs.groupby(["phantom", "method"], sort=False):
         row = {"phantom": ph, "uncertainty": "worst", "method": method,
-               "scenarios": int(d["scenarios"].min()), "d98_p5": d["d98_p5"].min(),
+               "scenarios": int(d["scenarios"].min()), "n_errors": int(len(d)),
+               "d98_p5": d["d98_p5"].min(),
                "d98_iqr": d["d98_iqr"].max(), "d98_mean": d["d98_mean"].min(),
                "d2_mean": d["d2_mean"].max(), "heart_d2_mean": d["heart_d2_mean"].max(),
                "lung_d2_mean": d["lung_d2_mean"].max(),
