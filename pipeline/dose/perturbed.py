@@ -1,5 +1,5 @@
 """Perturbed dose of an existing spot file: its spots and voxel rows under setup and range
-errors (issue 36; docs/method.md §4.5; the scenarios: :mod:`ipao.dose.uncertainty`).
+errors (issue 36; docs/method.md §4.4; the scenarios: :mod:`ipao.dose.uncertainty`).
 
 The phantom and plan geometry are rebuilt from the file's configuration
 (:func:`ipao.dose.generate.rebuild_for`), every phase's matrix is computed again by the file's

@@ -1,4 +1,4 @@
-"""Setup and range error scenarios of the dose (issue 36; docs/method.md §4.5).
+"""Setup and range error scenarios of the dose (issue 36; docs/method.md §4.4).
 
 An error scenario is a rigid setup shift of the patient relative to the beams and a range
 error; the perturbed dose is the dose of the *same* spots at the *same* reference-phase voxel

@@ -292,7 +292,7 @@ def _truth_stack(spec: RunSpec) -> PhaseStack | None:
 def _ipao_model(spec: RunSpec, ctx: WorkerContext) -> tuple[PhaseStack, ObjectiveSet]:
     """IPAO's dose model and objective: the nominal stack and the plan's objective, or, for a
     variant with ``model_errors``, the nominal and those scenarios' rows stacked with the mean
-    of the objective over them (docs/method.md §8.4)."""
+    of the objective over them (docs/method.md §7.5.3)."""
     global _MODEL
     errors = spec.model_errors
     if not errors:

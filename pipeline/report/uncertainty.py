@@ -1,4 +1,4 @@
-"""The study under setup and range errors (issue 36; docs/method.md §9.2): one table, one figure.
+"""The study under setup and range errors (issue 36; docs/method.md §9): one table, one figure.
 
 Every error scenario is one ``ipao evaluate --uncertainty NAME`` run into the same folder, its
 files named ``scenarios_<family tag>-<scenario>.csv`` (the nominal: ``scenarios_<family tag>.csv``),
