@@ -2,7 +2,7 @@
 #   make reproduce   the whole study (P101, P111, P114; 500 scenarios)  -> results/
 #   make ablations   IPAO with the oracle and adaptive-period predictors on the same 500
 #                    scenarios, then the other IPAO ablations  -> results/ablations/
-#   make test        the fast test suite (about 5 min with the install): before every commit
+#   make test        the fast test suite (about 6 min with the install): before every commit
 #   make test-all    every test, the slow ones included (CI runs this)
 # Each creates .venv and installs ipao on first use.
 
@@ -38,7 +38,7 @@ BEYOND_UNCERTAINTY_SCENARIOS ?= 50
 help:
 	@echo "make reproduce        run the whole study (generate, optimize, evaluate, report)"
 	@echo "make reproduce-quick  the same on the tiny phantom with few scenarios (minutes)"
-	@echo "make test             the fast tests (tiny and synthetic data; about 5 min): before each commit"
+	@echo "make test             the fast tests (tiny and synthetic data; about 6 min): before each commit"
 	@echo "make test-all         every test, the study-scale ones too (about 9 min; what CI runs)"
 	@echo "make ablations        the IPAO ablation study (data/ablations.toml; the predictor"
 	@echo "                      ablations on all 500 scenarios) -> results/ablations/"
