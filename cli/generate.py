@@ -79,7 +79,7 @@ def generate(
              "z+2mm: the patient shifted along patient x/y/z relative to the beams; range+3.5%: "
              "stopping power 3.5 % higher; joined by _ for a combined one, x+3mm_range-3.5%) or "
              "sets: lung (+-3 mm per axis, +-3.5 % range: 8), lung-combined (12), lung-all (20). "
-             "Scenarios already stored are kept. P101: about 5 min and 1.6 GB per scenario."),
+             "Scenarios already stored are kept. P101: about 2 min and 1.9 GB per scenario."),
     force: bool = typer.Option(False, "--force", help="--uncertainty: recompute scenarios "
                                                       "already stored."),
 ) -> None:

@@ -290,13 +290,11 @@ def _truth_stack(spec: RunSpec) -> PhaseStack | None:
 
 
 def _ipao_model(spec: RunSpec, ctx: WorkerContext) -> tuple[PhaseStack, ObjectiveSet]:
-    """IPAO's dose model and objective: the nominal stack and the plan's objective, or, for a
-    variant with ``model_errors``, the nominal and those scenarios' rows stacked with the mean
-    of the objective over them (docs/method.md §7.5.3)."""
+    """IPAO's dose model and objective for a variant with ``model_errors``: the nominal and
+    those scenarios' rows stacked, with the mean of the objective over them (docs/method.md
+    §7.5.3); built once per process."""
     global _MODEL
     errors = spec.model_errors
-    if not errors:
-        return ctx.stack, ctx.objset
     key = (spec.spot_file, errors)
     if _MODEL is not None and _MODEL[0] == key:
         return _MODEL[1]
@@ -341,7 +339,8 @@ def evaluate_chunk(task: tuple[RunSpec, tuple[int, ...]]) -> dict[str, np.ndarra
     # IPAO's controller keeps planning on its model (the nominal dose, or its expectation)
     truth = _truth_stack(spec)
     delivered_on = stack if truth is None else truth
-    model_stack, model_objset = _ipao_model(spec, ctx) if "ipao" in spec.methods else (stack, ctx.objset)
+    model_stack, model_objset = (_ipao_model(spec, ctx) if spec.model_errors and "ipao" in spec.methods
+                                 else (stack, ctx.objset))
     ipao_truth = truth if truth is not None else (None if model_stack is stack else stack)
     if spec.variant is None:
         predictor = Predictor(spec.predictor, data.mean_period_s)

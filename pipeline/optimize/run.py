@@ -28,8 +28,6 @@ from ..core.store import (
     read_plan,
     read_robust_stack,
     read_spot_data,
-    read_uncertainty_dose,
-    uncertainty_attrs,
     write_plan,
 )
 from ..dose.generate import d2_gy
@@ -318,16 +316,16 @@ def _spot_attrs(cfg: ExperimentConfig, n_grid: int, spots: np.ndarray | None,
 
 def _run_fourdro(path: Path, name: str, stack: PhaseStack, objset: ObjectiveSet, data: SpotData,
                  cfg: ExperimentConfig, bud: Budget, rr: RobustRows, progress: bool,
-                 extra_attrs: dict | None = None, start_stack: PhaseStack | None = None):
+                 extra_attrs: dict | None = None):
     """Run 4DRO over every scenario of ``stack`` (the 10 phases; for ``4dro-robust`` also the
     error scenarios' phases after them) and store the plan as ``name``; returns ``(weights,
-    plan spots, summary entry)``. The uniform start is taken on ``start_stack`` (default
-    ``stack``), the nominal phases."""
+    plan spots, summary entry)``. The uniform start is taken on the reference phase, one of the
+    10 nominal phases every such stack begins with."""
     lower = cfg.min_spot_weight_mu
     total = bud.fourdro_iterations if not bud.converge else None
     bar = _bar(progress, total, f"{data.name} {name.upper()}")
     res: FourDROResult = fourdro(stack, objset, data.reference_phase, lower,
-                                 uniform_start(start_stack or stack, data, cfg), bud,
+                                 uniform_start(stack, data, cfg), bud,
                                  on_iter=(lambda x, f: bar.update(1)) if bar else None,
                                  robust_rows=rr, filtering=cfg.filtering)
     if bar:
@@ -396,13 +394,10 @@ def optimize_fourdro_robust(path: str | Path, budget: str = "default",
     bud = Budget.from_config(budget, cfg)
     path = Path(path)
     check_plan_outputs(path, ["4dro"], "4dro-robust")
-    for e in scen:  # every scenario stored, before minutes of reading
-        if uncertainty_attrs(path, e.name) is None:
-            read_uncertainty_dose(path, e.name, phases)  # raises its one-line error
     data = read_spot_data(path, matrices=False)
     # one buffer for the nominal phases and the error scenarios' phases: the stack shares it
+    # (read_robust_stack refuses a scenario not stored before it reads any matrix)
     stack = PhaseStack(read_robust_stack(path, [e.name for e in scen], phases))
-    nominal = PhaseStack([stack.phase_matrix(p) for p in range(N_PHASES)])
     objset = ObjectiveSet.from_spot_data(cfg, data)
     rr = RobustRows(stack, objset)
     extra = {"robust_errors": ",".join(e.name for e in scen),
@@ -410,8 +405,10 @@ def optimize_fourdro_robust(path: str | Path, budget: str = "default",
              "robust_scenarios": int(stack.n_phases),
              "robust_formulation": "worst case of the robust terms over the 10 nominal phases and "
                                    "each error scenario's phases robust_phases"}
+    # the stack's first 10 phases are the nominal ones: the uniform start on the reference
+    # phase is 4DRO's
     x, spots, entry = _run_fourdro(path, "4dro-robust", stack, objset, data, cfg, bud, rr,
-                                   progress, extra, start_stack=nominal)
+                                   progress, extra)
     return {"methods": {"4dro-robust": entry}, "budget": bud.kind, "config_hash": config_hash(cfg),
             "term_names": objset.names,
             "spots": {"grid": data.n_spots, "plan": data.n_spots if spots is None else int(spots.size),

@@ -268,8 +268,14 @@ def _read_matrices(h5: h5py.File, keys: list[str], n_vox: int, n_spots: int,
     separately read phases held the file twice while it was copied (P114: 4.1 GB of
     matrices, 12 GB peak per evaluate worker). Each matrix is validated before the next is read.
     """
+    return _read_matrix_sources([(h5, key, src) for key in keys], n_vox, n_spots)
+
+
+def _read_matrix_sources(sources: list, n_vox: int, n_spots: int) -> list[sp.csc_array]:
+    """:func:`_read_matrices` for groups that may lie in several open files: ``sources`` is a
+    list of ``(h5, key, src)``; every matrix goes into the same two buffers, in order."""
     sizes = []
-    for key in keys:
+    for h5, key, src in sources:
         _check_matrix_layout(h5, key, src)
         sizes.append(int(h5[key + "/data"].shape[0]))
         if int(h5[key + "/indices"].shape[0]) != sizes[-1]:
@@ -278,7 +284,7 @@ def _read_matrices(h5: h5py.File, keys: list[str], n_vox: int, n_spots: int,
     data_all = np.empty(int(offsets[-1]), dtype=np.float32)
     indices_all = np.empty(int(offsets[-1]), dtype=np.int32)
     mats = []
-    for p, key in enumerate(keys):
+    for p, (h5, key, src) in enumerate(sources):
         lo, hi = int(offsets[p]), int(offsets[p + 1])
         mats.append(_read_matrix(h5, key, n_vox, n_spots, src, data_all[lo:hi],
                                  indices_all[lo:hi]))

@@ -164,30 +164,21 @@ def read_robust_stack(path: str | Path, scenarios: list[str], phases: tuple[int,
     StoreError
         As :func:`read_uncertainty_dose`, for a scenario that is not stored or not valid.
     """
-    import numpy as np
+    import contextlib
 
-    from .spot_data import _check_matrix_layout, _read_matrix
+    from .spot_data import _read_matrix_sources
 
-    sources = [(Path(path), f"dose/phase_{s:02d}", open_h5) for s in range(N_PHASES)]
     for name in scenarios:
         if uncertainty_attrs(path, name) is None:
             read_uncertainty_dose(path, name)  # its one-line error names the fix
-        sources += [(uncertainty_file(path, name), f"dose/phase_{s:02d}", _open) for s in phases]
-    with open_h5(path) as h5:
-        n_vox = int(_dataset(h5, "voxels/index", str(path), 1, "int").size)
-        n_spots = int(_dataset(h5, "spots/field", str(path), 1, "int").size)
-    sizes = []
-    for f, key, opener in sources:
-        with opener(f) as h5:
-            _check_matrix_layout(h5, key, str(f))
-            sizes.append(int(h5[key + "/data"].shape[0]))
-    offsets = np.concatenate([[0], np.cumsum(sizes, dtype=np.int64)])
-    data_all = np.empty(int(offsets[-1]), dtype=np.float32)
-    indices_all = np.empty(int(offsets[-1]), dtype=np.int32)
-    mats = []
-    for i, (f, key, opener) in enumerate(sources):
-        lo, hi = int(offsets[i]), int(offsets[i + 1])
-        with opener(f) as h5:
-            mats.append(_read_matrix(h5, key, n_vox, n_spots, str(f), data_all[lo:hi],
-                                     indices_all[lo:hi]))
-    return mats
+    with contextlib.ExitStack() as files:
+        h5 = files.enter_context(open_h5(path))
+        src = str(path)
+        n_vox = int(_dataset(h5, "voxels/index", src, 1, "int").size)
+        n_spots = int(_dataset(h5, "spots/field", src, 1, "int").size)
+        sources = [(h5, f"dose/phase_{s:02d}", src) for s in range(N_PHASES)]
+        for name in scenarios:
+            f = uncertainty_file(path, name)
+            side = files.enter_context(_open(f))
+            sources += [(side, f"dose/phase_{s:02d}", str(f)) for s in phases]
+        return _read_matrix_sources(sources, n_vox, n_spots)
