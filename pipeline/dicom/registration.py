@@ -142,6 +142,8 @@ class RegistrationQuality:
     inverse_consistency_p95_mm: float = float("nan")
     inverse_consistency_p95_region: str = ""   # the ROI holding most voxels >= the p95
     inverse_consistency_p95_share: float = 0.0  # its share of those voxels, 0-1
+    forward_seconds: float = 0.0       # wall time of the forward registration alone, s
+    forward_cpu_seconds: float = 0.0   # CPU time of this process during it (all threads), s
 
     def line(self) -> str:
         ic = ("" if not np.isfinite(self.inverse_consistency_mean_mm) else
@@ -327,12 +329,14 @@ def large_error_region(err: np.ndarray, region_of: np.ndarray, names: list[str]
 
 def register_phases(hu: list[np.ndarray], spacing_cm, origin_cm, reference_phase: int,
                     body: np.ndarray, cfg: RegistrationConfig, progress=None,
-                    rois: dict[str, np.ndarray] | None = None
+                    rois: dict[str, np.ndarray] | None = None, phases=None
                     ) -> tuple[list[np.ndarray], list[np.ndarray | None], list[RegistrationQuality]]:
     """Register the reference phase to every phase.
 
     ``rois`` (ipao names -> masks on the grid, optional) name where the inverse-consistency
-    error is large (:data:`IC_REGIONS`, module docstring).
+    error is large (:data:`IC_REGIONS`, module docstring). ``phases`` (optional): register
+    only these phases (a probe's subset, :mod:`ipao.dicom.registration_compare`); the others
+    get None as both fields and no quality entry.
 
     Returns ``(forward, backward, quality)``: per phase the displacement field (nx, ny, nz, 3)
     in cm on the reference grid (reference -> phase ``s``; zeros for the reference phase), the
@@ -373,9 +377,14 @@ def register_phases(hu: list[np.ndarray], spacing_cm, origin_cm, reference_phase
     region_of = np.full(int(body.sum()), len(regions), np.int64)
     for k in reversed(range(len(regions))):  # the first region listed wins
         region_of[rois[regions[k]][body]] = k
+    wanted = set(range(len(imgs)) if phases is None else (int(p) for p in phases))
     forward, backward, quality = [], [], []
     for s, img in enumerate(imgs):
         t0 = time.perf_counter()
+        if s != reference_phase and s not in wanted:
+            forward.append(None)
+            backward.append(None)
+            continue
         if s == reference_phase:
             forward.append(np.zeros((*shape, 3)))
             backward.append(np.zeros((*shape, 3)) if cfg.inverse_consistency else None)
@@ -384,7 +393,9 @@ def register_phases(hu: list[np.ndarray], spacing_cm, origin_cm, reference_phase
                                                else float("nan"), 1.0, 1.0, 0.0,
                                                reg_voxel_mm, n_box))
             continue
+        c0 = time.process_time()
         u_mm = field(imgs[reference_phase], img)
+        t_fwd, c_fwd = time.perf_counter() - t0, time.process_time() - c0
         mov = np.clip(hu[s], lo, hi)
         warped = ndimage.map_coordinates(mov, (idx + u_mm / sp_mm).reshape(-1, 3).T, order=1,
                                          mode="nearest").reshape(shape)
@@ -405,7 +416,8 @@ def register_phases(hu: list[np.ndarray], spacing_cm, origin_cm, reference_phase
         backward.append(v_cm)
         quality.append(RegistrationQuality(s, before, after, ic_mean, ic_max,
                                            float(jac[body].min()), float(jac[body].max()),
-                                           time.perf_counter() - t0, reg_voxel_mm, n_box))
+                                           time.perf_counter() - t0, reg_voxel_mm, n_box,
+                                           forward_seconds=t_fwd, forward_cpu_seconds=c_fwd))
         if cfg.inverse_consistency:
             q = quality[-1]
             q.inverse_consistency_p95_mm = p95

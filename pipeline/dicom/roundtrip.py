@@ -50,7 +50,8 @@ REG_MEAN_MM, REG_P95_MM = 1.0, 2.0
 D98_TOL_POINTS = 1.0
 
 
-def registration_error_mm(phantom, patient) -> dict:
+def registration_error_mm(phantom, patient, mask: np.ndarray | None = None,
+                          phases=None) -> dict:
     """Error of an imported patient's pull maps against the phantom's exact deformation.
 
     Parameters
@@ -59,19 +60,24 @@ def registration_error_mm(phantom, patient) -> dict:
         The phantom the DICOM was exported from (its ``pull_points`` are exact).
     patient : ipao.dicom.anatomy.ImportedPatient
         The import of that DICOM (pull maps from the registration).
+    mask : bool array on the phantom's grid, optional
+        Where the error is measured (default: the phantom's reference-phase ITV).
+    phases : iterable of int, optional
+        The phases pooled (default: every non-reference phase of ``patient``).
 
     Returns
     -------
     dict
-        ``mean_mm``, ``p95_mm``, ``max_mm`` over the voxel centres of the phantom's
-        reference-phase ITV in every non-reference phase (pooled), ``largest_true_mm`` (the
+        ``mean_mm``, ``p95_mm``, ``max_mm`` over the voxel centres of ``mask`` (the phantom's
+        reference-phase ITV) in the phases (pooled), ``largest_true_mm`` (the
         largest true displacement there, so that a small error means something), and
         ``per_phase``: phase -> {mean_mm, p95_mm, true_mean_mm}.
     """
-    itv = phantom.roi_masks(phantom.reference_phase)["ITV"]
-    pts = phantom.grid.centres(np.flatnonzero(itv.ravel()))
+    if mask is None:
+        mask = phantom.roi_masks(phantom.reference_phase)["ITV"]
+    pts = phantom.grid.centres(np.flatnonzero(mask.ravel()))
     errors, per_phase, largest = [], {}, 0.0
-    for s in range(len(patient.forward_cm)):
+    for s in (range(len(patient.forward_cm)) if phases is None else phases):
         if s == phantom.reference_phase:
             continue
         true = phantom.pull_points(s, pts) - pts
