@@ -11,6 +11,10 @@ that stores its density: at the reference phase,
    central-axis depth dose (geometric and water-equivalent), sigma at the peak, the peak
    height, entrance and integral of the laterally integrated depth dose, gamma 3 %/3 mm and
    2 %/2 mm (MC the reference), the CTV integral dose;
+   A field with a range shifter (the file's provenance ``range_shifter_wet_cm``) has it on
+   both sides: ipao's engine through its beam model
+   (:meth:`ipao.dose.BeamModel.with_range_shifter`), MCsquare as its own water slab at the
+   same distance (:class:`ipao.dose.mcsquare_io.RangeShifterSlab`);
 2. a stored plan (default 4DRO) per field and in sum: CTV D98 / D50 / D2 / mean
    (:mod:`ipao.evaluate.metrics`), the MC/ipao dose ratio by depth inside the CTV surface,
    gamma; with ``plan_in_water`` the plan in the water box too (its high-dose ratio, gamma).
@@ -121,7 +125,7 @@ def validate_dose(path: str | Path, settings: ValidateSettings) -> ValidateRepor
     from .dicom.hu_calibration import load_calibration
     from .dose import BeamModel, load_default_beam_model, rsp_from_density
     from .dose.mcsquare import McsquareEngine, find_mcsquare, phantom_ct, water_ct
-    from .dose.mcsquare_io import DEFAULT_BANDS, read_materials
+    from .dose.mcsquare_io import DEFAULT_BANDS, range_shifters_of, read_materials
     from .model.geometry import Grid
 
     s = settings
@@ -158,6 +162,7 @@ def validate_dose(path: str | Path, settings: ValidateSettings) -> ValidateRepor
            "water": water_ct(grid, materials)}
     rsps = {"phantom": rsp, "water": np.ones(grid.shape, np.float32)}
     angles = np.asarray(data.field_angles_deg, float)
+    shifters = range_shifters_of(data.provenance, len(angles), str(path))
     spot_fields = _spot_fields(angles, s.spot_fields)
     report = ValidateReport(name=data.name)
     cache = None if s.cache_dir is None else Path(s.cache_dir)
@@ -181,12 +186,12 @@ def validate_dose(path: str | Path, settings: ValidateSettings) -> ValidateRepor
     with McsquareEngine(install, bm, s.threads, cache) as mc:
         spot_rows, examples, spot_check = compare_spots(
             data, grid, angles, iso, sample, cts, rsps, ctv, bm, rel_cutoff, influence, mc, s,
-            bar, run_seed)
+            bar, run_seed, shifters)
         plan_rows, depth_rows, plan_extra = [], [], {}
         if plan is not None:
             plan_rows, depth_rows, plan_extra = compare_plan(
                 data, grid, angles, iso, plan, cts, rsps, ctv, bm, rel_cutoff, influence, mc,
-                s, bar, run_seed)
+                s, bar, run_seed, shifters)
         bar.close()
         runs = [r.stats() for r in mc.runs]
     report.outputs = _write_outputs(data, s, spot_rows, plan_rows, depth_rows, examples,
@@ -247,6 +252,11 @@ def _write_outputs(data, s: ValidateSettings, spot_rows, plan_rows, depth_rows, 
     name = data.name
     prov = provenance(stage="validate-dose", spot_file=str(data.name), engine=s.engine,
                       ipao_engine=s.ipao_engine or "default", seed=int(s.seed))
+    if data.provenance.get("range_shifter_wet_cm"):
+        prov["range_shifter_wet_cm"] = str(data.provenance["range_shifter_wet_cm"])
+        prov["range_shifter_distance_cm"] = float(data.provenance.get(
+            "range_shifter_distance_cm", 30.0))
+        prov["range_shifter_mc"] = "MCsquare's own slab: Water at 1 g/cm3, WET and distance as ipao's"
     header = " ".join(f"{k}={v}" for k, v in prov.items() if k in ("ipao_version", "source_hash",
                                                                     "git_commit", "seed"))
     written = []

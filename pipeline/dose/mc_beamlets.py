@@ -14,7 +14,9 @@ primary (as ``Dose.mhd``; in beamlet mode every spot gets ``Num_Primaries`` prim
 
 A unit (:class:`UnitJob`, picklable, so a Dask worker runs it from itself alone) is one
 MCsquare beamlet run (``Beamlet_Mode``, sparse output at threshold 0, :func:`beamlet_config`)
-of the spots of one field on one phase's CT; :func:`run_unit` scales it to Gy per MU, pulls it
+of the spots of one field (with its range shifter, MCsquare's own water slab,
+:class:`.mcsquare_io.RangeShifterSlab`) on one phase's CT; :func:`run_unit` scales it to Gy
+per MU (the open beam's protons per MU: MCsquare loses the slab's share itself), pulls it
 back (:func:`trilinear_matrix`), drops entries below the relative cut-off of each spot's maximum
 (:func:`cut_columns`) and caches the result by a hash of everything it depends on
 (:func:`unit_key`). :func:`noise_estimate` is the per-voxel relative noise of two independent
@@ -276,6 +278,8 @@ class UnitJob:
     pull: sp.csr_array | None   # rows x grid voxels; None: keep the grid (noise estimate)
     rel_cutoff: float
     cache_dir: str
+    range_shifter_wet_cm: float = 0.0       # the field's range shifter (0: none)
+    range_shifter_distance_cm: float = 30.0
 
 
 def _mc_engine(job: UnitJob):
@@ -287,7 +291,8 @@ def _mc_engine(job: UnitJob):
     ct = McsquareCT(name=f"phase{job.unit.phase}", hu=job.hu, calibration=job.calibration,
                     grid=job.grid)
     fld = McField(float(job.gantry_deg), tuple(job.isocentre_cm), np.asarray(job.energy_mev),
-                  np.asarray(job.y_cm), np.asarray(job.z_cm), np.ones(len(job.energy_mev)))
+                  np.asarray(job.y_cm), np.asarray(job.z_cm), np.ones(len(job.energy_mev)),
+                  float(job.range_shifter_wet_cm), float(job.range_shifter_distance_cm))
     files = eng.inputs(ct, [fld], int(job.primaries), int(job.unit.seed))
     files["config.txt"] = beamlet_config(files["config.txt"])
     return eng, ct, files
@@ -353,7 +358,7 @@ def run_unit(job: UnitJob, key: str | None = None) -> dict:
     if head["n_spots"] != len(job.energy_mev) or tuple(head["shape"]) != tuple(job.grid.shape):
         raise SparseFormatError(f"MCsquare wrote {head['n_spots']} beamlets on {head['shape']} "
                                 f"for {len(job.energy_mev)} spots on {tuple(job.grid.shape)}")
-    scale = np.asarray(job.beam_model.protons_per_mu_at(np.asarray(job.energy_mev)), float) \
+    scale = np.asarray(eng.beam_model.protons_per_mu_at(np.asarray(job.energy_mev)), float) \
         * EV_PER_G_TO_GY
     raw = sp.csc_array(raw.astype(np.float64) @ sp.diags_array(scale))
     mat = raw if job.pull is None else sp.csc_array(job.pull @ raw)

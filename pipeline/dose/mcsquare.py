@@ -47,6 +47,7 @@ from .mcsquare_io import (
     MATCH_ENERGY_MEV,
     Material,
     McField,
+    RangeShifterSlab,
     ScannerCalibration,
     beam_data_library,
     config_text,
@@ -71,6 +72,8 @@ WHEEL_FOLDER = "opentps/core/processing/doseCalculation/protons/MCsquare/"
 _UNPACK = re.compile(r"^(MCsquare_linux[a-z0-9_]*|libMCsquare\.so|(Materials|Scanners|BDL)/.*)$")
 #: eV/g -> Gy (J/kg)
 EV_PER_G_TO_GY = 1.602176634e-19 * 1e3
+#: how far upstream of a range shifter's upstream face the primaries start, mm
+RANGE_SHIFTER_MARGIN_MM = 10.0
 #: message for a missing MCsquare
 MISSING_HINT = "run `make mc-env` (or point $IPAO_MCSQUARE at an MCsquare directory)"
 
@@ -305,6 +308,10 @@ class McsquareEngine:
     def __init__(self, install: McsquareInstall, beam_model, threads: int = 2,
                  cache_dir: str | Path | None = None):
         self.install = install
+        # the machine's open beam: MCsquare transports the range shifter itself (the fluence
+        # it loses there is its own), so protons per MU are the nominal ones
+        if getattr(beam_model, "range_shifter", None) is not None:
+            beam_model = beam_model.with_range_shifter(None)
         self.beam_model = beam_model
         self.threads = int(threads)
         self.cache_dir = Path(cache_dir) if cache_dir is not None else None
@@ -312,15 +319,36 @@ class McsquareEngine:
         self._scratch: Path | None = None
         self._ct_dirs: dict[str, Path] = {}
         self.runs: list[McRun] = []
+        self._water_label: int | None = None
 
     # -- inputs
     def inputs(self, ct: McsquareCT, fields: list[McField], primaries: int, seed: int) -> dict:
-        """Every input file's text but the CT's, by file name."""
-        nozzle = max(nozzle_distance_mm(ct.grid, f.isocentre_cm, f.gantry_deg) for f in fields)
+        """Every input file's text but the CT's, by file name.
+
+        A field with a range shifter (:attr:`McField.range_shifter_wet_cm`) gets MCsquare's
+        own: the library's water slab (:class:`RangeShifterSlab`) and, in the plan, its WET
+        and distance per control point; the primaries then start upstream of the slab's
+        upstream face. Without one the files are those of an open beam, byte for byte (the
+        cache keys of earlier runs stay valid)."""
+        nozzle = max(max(nozzle_distance_mm(ct.grid, f.isocentre_cm, f.gantry_deg),
+                         f.upstream_reach_mm() + RANGE_SHIFTER_MARGIN_MM if f.has_range_shifter
+                         else 0.0) for f in fields)
+        slab = None
+        if any(f.has_range_shifter for f in fields):
+            slab = RangeShifterSlab(self.water_label(), max(10.0 * f.range_shifter_wet_cm
+                                                            for f in fields))
         return {**ct.calibration.files(),
-                "BDL.txt": beam_data_library(self.beam_model, nozzle),
+                "BDL.txt": beam_data_library(self.beam_model, nozzle, range_shifter=slab),
                 "PlanPencil.txt": plan_text(fields, ct.grid),
                 "config.txt": config_text(primaries, seed, self.threads)}
+
+    def water_label(self) -> int:
+        """MCsquare's label of Water (the range shifter's material)."""
+        if self._water_label is None:
+            from .mcsquare_io import read_materials
+
+            self._water_label = read_materials(self.install.materials_dir, ["Water"])["Water"].label
+        return self._water_label
 
     def key(self, ct: McsquareCT, files: dict[str, str]) -> str:
         h = hashlib.sha256(self._identity.encode())

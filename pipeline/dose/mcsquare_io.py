@@ -9,8 +9,9 @@ readers parse them; every length in them is mm, every energy MeV).
   :func:`matched_calibration` so that MCsquare's stopping power is ipao's band by band;
 * the CT and the dose: MetaImage (``.mhd`` header + ``.raw`` float32, x fastest), stored with x
   reversed (:func:`to_mcsquare`);
-* the beam data library ``BDL.txt`` (:func:`beam_data_library`), the plan ``PlanPencil.txt``
-  (:func:`plan_text`), the run's ``config.txt`` (:func:`config_text`).
+* the beam data library ``BDL.txt`` (:func:`beam_data_library`, with ipao's range shifter as
+  a water slab, :class:`RangeShifterSlab`), the plan ``PlanPencil.txt`` (:func:`plan_text`;
+  a field's range shifter per control point), the run's ``config.txt`` (:func:`config_text`).
 
 The coordinate frame (measured with single spots in a water box): MCsquare's isocentre is mm
 from the corner of voxel (0, 0, 0), its gantry angle and BEV spot axes are ipao's (gantry 0 from
@@ -272,6 +273,36 @@ def read_mhd(path: str | Path) -> np.ndarray:
     return data.reshape(shape[::-1]).transpose(2, 1, 0).astype(np.float32)
 
 
+# --------------------------------------------------------------------------- range shifter
+#: the ID of ipao's range shifter in the beam data library and the plan
+RANGE_SHIFTER_ID = "ipao_water_slab"
+
+
+@dataclass(frozen=True)
+class RangeShifterSlab:
+    """ipao's range shifter as MCsquare's beam data library describes one: a ``binary`` slab
+    (in or out per control point) of MCsquare material ``material_label`` at ``density_g_cm3``.
+
+    MCsquare makes the slab ``WET / SPR`` thick, ``SPR`` the material's stopping power relative
+    to water at 100 MeV times its density, places its downstream face at the plan's
+    ``IsocenterToRangeShifterDistance`` and transports the primaries through it (energy loss
+    and straggling, multiple scattering, nuclear interactions), then through air to the CT.
+    ipao models its shifter as water (:mod:`ipao.dose.range_shifter`), so the slab is MCsquare's
+    Water at 1 g/cm³: thickness = WET exactly. ``wet_mm`` is the library's nominal thickness
+    (MCsquare reads it; each control point of :func:`plan_text` gives its own)."""
+
+    material_label: int
+    wet_mm: float
+    density_g_cm3: float = 1.0
+    rs_id: str = RANGE_SHIFTER_ID
+
+    def bdl_lines(self) -> list[str]:
+        return ["Range Shifter parameters", f"RS_ID = {self.rs_id}", "RS_type = binary",
+                f"RS_material = {int(self.material_label)}",
+                f"RS_density = {float(self.density_g_cm3):.6f}",
+                f"RS_WET = {float(self.wet_mm):.6f}", ""]
+
+
 # --------------------------------------------------------------------------- beam data library
 #: virtual source (SMX, SMY) distance to the isocentre, mm: far away, a parallel beam as ipao's
 VIRTUAL_SOURCE_MM = 1e5
@@ -287,7 +318,8 @@ _BDL_COLUMNS = ("NominalEnergy", "MeanEnergy", "EnergySpread", "ProtonsMU", "Wei
 
 def beam_data_library(beam_model, nozzle_to_isocentre_mm: float,
                       virtual_source_mm: float = VIRTUAL_SOURCE_MM,
-                      divergence_rad: float = DIVERGENCE_RAD) -> str:
+                      divergence_rad: float = DIVERGENCE_RAD,
+                      range_shifter: RangeShifterSlab | None = None) -> str:
     """ipao's beam model as an MCsquare beam data library (single Gaussian, parallel beam).
 
     Per tabulated energy: mean energy = nominal (ipao's spot energy is the energy entering the
@@ -295,7 +327,12 @@ def beam_data_library(beam_model, nozzle_to_isocentre_mm: float,
     protons per MU, one Gaussian of weight 1 with sigma = ipao's spot size in air (mm) in both
     axes, ``divergence_rad`` and no correlation; the second Gaussian has weight 0. The
     primaries start ``nozzle_to_isocentre_mm`` upstream of the isocentre (outside the CT:
-    MCsquare moves them to the CT through air, losing energy, without scattering)."""
+    MCsquare moves them to the CT through air, losing energy, without scattering).
+
+    ``range_shifter``: the slab the plan's fields may put in the beam
+    (:class:`RangeShifterSlab`, a ``Range Shifter parameters`` block: its ID, ``binary``, its
+    material label and density; the thickness and position are the plan's, per control point,
+    :func:`plan_text`). None writes no block (the library of an open beam, unchanged)."""
     e = np.asarray(beam_model.energy_mev, float)
     spread = 100.0 * np.asarray(beam_model.sigma_e_mev, float) / e
     sig = 10.0 * np.asarray(beam_model.sigma_air_cm, float)
@@ -303,8 +340,10 @@ def beam_data_library(beam_model, nozzle_to_isocentre_mm: float,
     lines = [_BDL_HEADER, f"# ipao beam model '{beam_model.name}' ({beam_model.source})", "",
              "Nozzle exit to Isocenter distance", f"{nozzle_to_isocentre_mm:.4f}", "",
              "SMX to Isocenter distance", f"{virtual_source_mm:.4f}", "",
-             "SMY to Isocenter distance", f"{virtual_source_mm:.4f}", "",
-             "Beam parameters", f"{len(e)} energies", "", " \t ".join(_BDL_COLUMNS)]
+             "SMY to Isocenter distance", f"{virtual_source_mm:.4f}", ""]
+    if range_shifter is not None:
+        lines += range_shifter.bdl_lines()
+    lines += ["Beam parameters", f"{len(e)} energies", "", " \t ".join(_BDL_COLUMNS)]
     d = float(divergence_rad)
     for i in range(len(e)):
         row = [e[i], e[i], spread[i], nmu[i], 1.0, sig[i], d, 0.0, sig[i], d, 0.0,
@@ -315,7 +354,8 @@ def beam_data_library(beam_model, nozzle_to_isocentre_mm: float,
 
 def read_beam_data_library(text: str) -> dict[str, np.ndarray | float]:
     """The numbers of a beam data library (the inverse of :func:`beam_data_library`):
-    ``nozzle_mm``, ``smx_mm``, ``smy_mm`` and one array per column of :data:`_BDL_COLUMNS`."""
+    ``nozzle_mm``, ``smx_mm``, ``smy_mm``, one array per column of :data:`_BDL_COLUMNS` and,
+    when it has any, ``range_shifters`` (each block's ``key = value`` pairs, as text)."""
     lines = text.splitlines()
     if not lines or lines[0] != _BDL_HEADER:
         raise IpaoError("not an MCsquare UPenn beam data library")
@@ -325,6 +365,15 @@ def read_beam_data_library(text: str) -> dict[str, np.ndarray | float]:
     for i, line in enumerate(lines):
         if line in keys:
             out[keys[line]] = float(lines[i + 1].split()[0])
+        if line == "Range Shifter parameters":
+            rs: dict[str, str] = {}
+            for entry in lines[i + 1:]:
+                kv = entry.split("#", 1)[0]
+                if "=" not in kv:
+                    break
+                k, v = (t.strip() for t in kv.split("=", 1))
+                rs[k] = v
+            out.setdefault("range_shifters", []).append(rs)
         if line.startswith("NominalEnergy"):
             rows = np.array([[float(v) for v in r.split()] for r in lines[i + 1:] if r.strip()])
             for j, c in enumerate(_BDL_COLUMNS):
@@ -357,7 +406,9 @@ def nozzle_distance_mm(grid, isocentre_cm, gantry_deg: float, margin_mm: float =
 @dataclass(frozen=True)
 class McField:
     """One field of an MCsquare plan: gantry angle (ipao's convention, which is MCsquare's),
-    the isocentre (patient cm), and its spots (energy MeV, BEV y and z cm, MU)."""
+    the isocentre (patient cm), its spots (energy MeV, BEV y and z cm, MU) and its range
+    shifter (water-equivalent thickness, cm, 0: none; its downstream face's distance from the
+    isocentre, cm; :mod:`ipao.dose.range_shifter`)."""
 
     gantry_deg: float
     isocentre_cm: tuple[float, float, float]
@@ -365,6 +416,19 @@ class McField:
     y_cm: np.ndarray
     z_cm: np.ndarray
     mu: np.ndarray
+    range_shifter_wet_cm: float = 0.0
+    range_shifter_distance_cm: float = 30.0
+
+    @property
+    def has_range_shifter(self) -> bool:
+        return float(self.range_shifter_wet_cm) > 0.0
+
+    def upstream_reach_mm(self) -> float:
+        """How far upstream of the isocentre the beam must start for the slab: its upstream
+        face (distance + WET of water), mm; 0 without one."""
+        if not self.has_range_shifter:
+            return 0.0
+        return 10.0 * (float(self.range_shifter_distance_cm) + float(self.range_shifter_wet_cm))
 
 
 def plan_text(fields: list[McField], grid, name: str = "ipao") -> str:
@@ -372,7 +436,10 @@ def plan_text(fields: list[McField], grid, name: str = "ipao") -> str:
     first appearance), spot X = ipao's BEV y and Y = ipao's z, in mm, weights in MU.
 
     MCsquare turns BEV (X, Y) into the CT frame as ipao does (X along ``u(theta) = (cos,
-    -sin, 0)``, Y along +z), so the spot coordinates pass unchanged."""
+    -sin, 0)``, Y along +z), so the spot coordinates pass unchanged. A field with a range
+    shifter names :data:`RANGE_SHIFTER_ID` (``binary``) and every control point puts it in
+    (``IN``) with its distance from the isocentre and its WET, mm (the library needs the
+    block of :class:`RangeShifterSlab`)."""
     total = float(sum(np.sum(f.mu) for f in fields))
     out = ["#TREATMENT-PLAN-DESCRIPTION", "#PlanName", name, "#NumberOfFractions", "1",
            "##FractionID", "1", "##NumberOfFields", str(len(fields))]
@@ -388,16 +455,24 @@ def plan_text(fields: list[McField], grid, name: str = "ipao") -> str:
         out += ["", "#FIELD-DESCRIPTION", "###FieldID", str(i + 1),
                 "###FinalCumulativeMeterSetWeight", f"{cumulative_field:.9g}",
                 "###GantryAngle", f"{float(f.gantry_deg):.6f}", "###PatientSupportAngle", "0.0",
-                "###IsocenterPosition", f"{iso[0]:.6f}\t{iso[1]:.6f}\t{iso[2]:.6f}",
-                "###NumberOfControlPoints", str(len(energies)), "", "#SPOTS-DESCRIPTION"]
+                "###IsocenterPosition", f"{iso[0]:.6f}\t{iso[1]:.6f}\t{iso[2]:.6f}"]
+        rs = f.has_range_shifter
+        if rs:
+            out += ["###RangeShifterID", RANGE_SHIFTER_ID, "###RangeShifterType", "binary"]
+        out += ["###NumberOfControlPoints", str(len(energies)), "", "#SPOTS-DESCRIPTION"]
         cumulative = 0.0
         for j, e in enumerate(energies):
             sel = np.flatnonzero(np.asarray(f.energy_mev, float) == e)
             cumulative += float(np.sum(f.mu[sel]))
             out += ["####ControlPointIndex", str(j + 1), "####SpotTunnedID", "1",
                     "####CumulativeMetersetWeight", f"{cumulative:.9g}",
-                    "####Energy (MeV)", f"{e:.6f}", "####NbOfScannedSpots", str(len(sel)),
-                    "####X Y Weight"]
+                    "####Energy (MeV)", f"{e:.6f}"]
+            if rs:
+                out += ["####RangeShifterSetting", "IN", "####IsocenterToRangeShifterDistance",
+                        f"{10 * float(f.range_shifter_distance_cm):.6f}",
+                        "####RangeShifterWaterEquivalentThickness",
+                        f"{10 * float(f.range_shifter_wet_cm):.6f}"]
+            out += ["####NbOfScannedSpots", str(len(sel)), "####X Y Weight"]
             out += [f"{10 * f.y_cm[k]:.6f} {10 * f.z_cm[k]:.6f} {f.mu[k]:.9g}" for k in sel]
     return "\n".join(out) + "\n"
 
@@ -422,3 +497,54 @@ def config_text(primaries: int, seed: int, threads: int, beamlets: bool = False,
     fmt = {True: "True", False: "False"}
     return "".join(f"{k}\t{fmt.get(v, v) if isinstance(v, bool) else v}\n"
                    for k, v in items.items())
+
+
+def read_plan_range_shifters(text: str) -> list[dict]:
+    """The range shifter of each field of a ``PlanPencil`` text (what :func:`plan_text`
+    wrote, read back as MCsquare's reader does): per field ``{"id", "type", "layers"}``, each
+    layer ``(setting, isocentre-to-shifter distance mm, WET mm)``; ``id`` None and no layers
+    for a field without one."""
+    lines = [ln.strip() for ln in text.splitlines()]
+    fields: list[dict] = []
+    for i, line in enumerate(lines):
+        nxt = lines[i + 1] if i + 1 < len(lines) else ""
+        if line == "#FIELD-DESCRIPTION":
+            fields.append({"id": None, "type": None, "layers": []})
+        elif not fields:
+            continue
+        elif line == "###RangeShifterID":
+            fields[-1]["id"] = nxt
+        elif line == "###RangeShifterType":
+            fields[-1]["type"] = nxt
+        elif line == "####RangeShifterSetting":
+            fields[-1]["layers"].append([nxt, float("nan"), float("nan")])
+        elif line == "####IsocenterToRangeShifterDistance":
+            fields[-1]["layers"][-1][1] = float(nxt)
+        elif line == "####RangeShifterWaterEquivalentThickness":
+            fields[-1]["layers"][-1][2] = float(nxt)
+    for f in fields:
+        f["layers"] = [tuple(v) for v in f["layers"]]
+    return fields
+
+
+def range_shifters_of(provenance: dict, n_fields: int, where: str = "spot file"
+                      ) -> list[tuple[float, float]]:
+    """Each field's range shifter ``(WET cm, distance cm)`` as a spot file records it
+    (provenance ``range_shifter_wet_cm``, one value per field, and
+    ``range_shifter_distance_cm``; absent or all 0: none, ``(0.0, 30.0)``). One-line
+    :class:`IpaoError` when the record is not one number in [0, 30] cm per field."""
+    raw = provenance.get("range_shifter_wet_cm")
+    dist_raw = provenance.get("range_shifter_distance_cm", 30.0)
+    try:
+        dist = float(dist_raw)
+        wets = [float(v) for v in str(raw).split(",") if v.strip()] if raw not in (None, "") \
+            else [0.0] * n_fields
+    except ValueError:
+        raise IpaoError(f"{where}: range_shifter_wet_cm {raw!r} / range_shifter_distance_cm "
+                        f"{dist_raw!r} in its provenance are not numbers") from None
+    if len(wets) != n_fields or not all(0.0 <= w <= 30.0 for w in wets) \
+            or not 0.0 <= dist <= 300.0:
+        raise IpaoError(f"{where}: range_shifter_wet_cm {raw!r} in its provenance is not one "
+                        f"thickness in [0, 30] cm per field ({n_fields} fields) with a distance "
+                        "in [0, 300] cm")
+    return [(w, dist) for w in wets]

@@ -104,11 +104,26 @@ def spot_metrics(ipao: np.ndarray, mc: np.ndarray, frame: BeamFrame, rsp: np.nda
     return row, curves
 
 
+def field_beam(beam_model, shifters, f: int):
+    """Field ``f``'s machine for ipao's engine (with its range shifter, when it has one) and
+    its range shifter for MCsquare's field, ``(wet_cm, distance_cm)``; ``shifters`` None or
+    the field's WET 0: the open beam."""
+    from ..dose.range_shifter import RangeShifter
+
+    wet, dist = shifters[f] if shifters else (0.0, 30.0)
+    if wet > 0:
+        return beam_model.with_range_shifter(RangeShifter(float(wet), float(dist))), (wet, dist)
+    return beam_model, (0.0, float(dist))
+
+
 def compare_spots(data, grid, angles, iso, sample, cts, rsps, ctv, beam_model, rel_cutoff,
-                  influence, mc, settings, bar, run_seed) -> tuple[list[dict], list[dict], dict]:
+                  influence, mc, settings, bar, run_seed, shifters=None
+                  ) -> tuple[list[dict], list[dict], dict]:
     """The sampled spots in the phantom and the water box: rows (one per spot and medium),
     example curves (the first spot of each class, and one in water) and the check of ipao's
-    engine against the stored reference-phase columns."""
+    engine against the stored reference-phase columns. ``shifters``: each field's range
+    shifter ``(wet_cm, distance_cm)`` (:func:`ipao.dose.mcsquare_io.range_shifters_of`), on
+    both engines."""
     centres = grid.centres()
     ref_mat = data.dose_influence[int(data.reference_phase)]
     rows, examples, seen = [], [], set()
@@ -117,9 +132,10 @@ def compare_spots(data, grid, angles, iso, sample, cts, rsps, ctv, beam_model, r
         mine = [s for s in sample if int(data.spots.field[s.spot]) == f]
         k = np.array([s.spot for s in mine])
         sp_ = data.spots
+        bm_f, (rs_wet, rs_dist) = field_beam(beam_model, shifters, f)
         for medium in ("phantom", "water"):
             mat = influence(rsps[medium], grid, float(angles[f]), iso, sp_.y_cm[k], sp_.z_cm[k],
-                            sp_.energy_mev[k], centres, beam_model, rel_cutoff=rel_cutoff).tocsc()
+                            sp_.energy_mev[k], centres, bm_f, rel_cutoff=rel_cutoff).tocsc()
             for j, stop in enumerate(mine):
                 col = mat[:, [j]].toarray().ravel()
                 if medium == "phantom":
@@ -131,7 +147,8 @@ def compare_spots(data, grid, angles, iso, sample, cts, rsps, ctv, beam_model, r
                 run = mc.run(cts[medium], [McField(float(angles[f]), tuple(iso),
                                                    np.array([sp_.energy_mev[stop.spot]]),
                                                    np.array([sp_.y_cm[stop.spot]]),
-                                                   np.array([sp_.z_cm[stop.spot]]), np.ones(1))],
+                                                   np.array([sp_.z_cm[stop.spot]]), np.ones(1),
+                                                   rs_wet, rs_dist)],
                              settings.primaries, run_seed(settings.seed, f"spot-{medium}", stop.spot),
                              label=f"spot {stop.spot} {medium}")
                 bar.update(1)
@@ -144,6 +161,7 @@ def compare_spots(data, grid, angles, iso, sample, cts, rsps, ctv, beam_model, r
                              "energy_mev": float(sp_.energy_mev[stop.spot]),
                              "y_cm": float(sp_.y_cm[stop.spot]), "z_cm": float(sp_.z_cm[stop.spot]),
                              "lung_path_cm": stop.lung_path_cm, "stop_wepl_cm": stop.wepl_cm,
+                             "range_shifter_wet_cm": float(rs_wet),
                              **metrics, "mc_primaries": run.primaries,
                              "mc_uncertainty_percent": run.uncertainty_percent,
                              "mc_seconds": run.seconds, "mc_seed": run.seed})
@@ -185,10 +203,12 @@ def plan_metrics(ipao: np.ndarray, mc: np.ndarray, ctv: np.ndarray, voxel_cm: fl
 
 
 def compare_plan(data, grid, angles, iso, plan, cts, rsps, ctv, beam_model, rel_cutoff,
-                 influence, mc, settings, bar, run_seed) -> tuple[list[dict], list[dict], dict]:
+                 influence, mc, settings, bar, run_seed, shifters=None
+                 ) -> tuple[list[dict], list[dict], dict]:
     """A stored plan per field and in sum, in the phantom (and the water box): rows, the
     MC/ipao ratio by depth inside the CTV (phantom, sum) and the check of ipao's engine against
-    the stored reference-phase matrix times the weights."""
+    the stored reference-phase matrix times the weights. ``shifters`` as for
+    :func:`compare_spots`."""
     w = np.asarray(plan.weights, float)
     sp_ = data.spots
     centres = grid.centres()
@@ -201,13 +221,15 @@ def compare_plan(data, grid, angles, iso, plan, cts, rsps, ctv, beam_model, rel_
         for f, angle in enumerate(angles):
             k = np.flatnonzero((sp_.field == f) & (w > 0))
             dose_i = np.zeros(grid.n_voxels)
+            bm_f, (rs_wet, rs_dist) = field_beam(beam_model, shifters, f)
             for a in range(0, k.size, _PLAN_CHUNK):
                 kk = k[a:a + _PLAN_CHUNK]
                 mat = influence(rsps[medium], grid, float(angle), iso, sp_.y_cm[kk], sp_.z_cm[kk],
-                                sp_.energy_mev[kk], centres, beam_model, rel_cutoff=rel_cutoff)
+                                sp_.energy_mev[kk], centres, bm_f, rel_cutoff=rel_cutoff)
                 dose_i += mat @ w[kk]
             run = mc.run(cts[medium], [McField(float(angle), tuple(iso), sp_.energy_mev[k],
-                                               sp_.y_cm[k], sp_.z_cm[k], w[k])],
+                                               sp_.y_cm[k], sp_.z_cm[k], w[k], rs_wet,
+                                               rs_dist)],
                          settings.plan_primaries, run_seed(settings.seed, f"plan-{medium}", f),
                          label=f"plan field {angle:g} {medium}")
             bar.update(1)
@@ -215,6 +237,7 @@ def compare_plan(data, grid, angles, iso, plan, cts, rsps, ctv, beam_model, rel_
             dm = run.dose.astype(np.float64)
             rows.append({"phantom": data.name, "plan": settings.plan, "medium": medium,
                          "field": f"{angle:g}", "spots": int(k.size), "mu": float(w[k].sum()),
+                         "range_shifter_wet_cm": float(rs_wet),
                          **plan_metrics(di, dm, ctv, h, medium == "phantom"),
                          "mc_primaries": run.primaries,
                          "mc_uncertainty_percent": run.uncertainty_percent,
