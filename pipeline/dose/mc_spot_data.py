@@ -169,6 +169,29 @@ def subset_spots(table, index: np.ndarray):
                      z_cm=table.z_cm[idx].astype(float))
 
 
+@dataclass
+class McSource:
+    """What an MC spot file is computed from (the phantom's spot file, or an import's run):
+
+    ``meta``: the analytical spot data the MC file copies its rows, ROIs, masks, density and
+    breathing from (no matrices); ``spots``: the spot table MC computes (delivery order);
+    ``cts``: each phase's :class:`.mcsquare.McsquareCT` (or a callable of the phase giving
+    it); ``pull_points(s, centres)``: where reference-phase tissue is on phase ``s``;
+    ``shifters``: each field's range shifter ``(wet_cm, distance_cm)``; ``provenance``: the
+    MC file's provenance before the ``mc_*`` keys; ``label``: what the spots are, for the
+    report."""
+
+    meta: object
+    spots: object
+    cts: object
+    pull_points: object
+    isocentre_cm: tuple
+    shifters: list
+    provenance: dict
+    label: str
+    rel_cutoff: float = DEFAULT_REL_CUTOFF
+
+
 def generate_mc_spot_data(settings: McSettings, out: str | Path, hu_calibration,
                           beam_model=None, executor=None, on_unit=None) -> McReport:
     """Write the MC spot file ``out`` (module docstring); returns its report.
@@ -181,13 +204,9 @@ def generate_mc_spot_data(settings: McSettings, out: str | Path, hu_calibration,
     Nothing is written at ``out`` unless every unit finished (the file is written atomically
     by :func:`ipao.core.store.write_spot_data`); finished units stay in the cache.
     """
-    from ..core.progress import progress_bar
-    from ..core.provenance import provenance
-    from ..core.store import SpotData, read_plan, read_spot_data, write_spot_data
-    from ..dose import load_default_beam_model
-    from ..model.geometry import Grid
+    from ..core.store import read_plan, read_spot_data
     from .mcsquare import find_mcsquare, phantom_ct
-    from .mcsquare_io import DEFAULT_BANDS, read_materials
+    from .mcsquare_io import DEFAULT_BANDS, range_shifters_of, read_materials
 
     s = settings
     t_start = time.perf_counter()
@@ -204,24 +223,75 @@ def generate_mc_spot_data(settings: McSettings, out: str | Path, hu_calibration,
     if len(iso) != 3:
         raise IpaoError(f"--spots-from {src}: no isocentre_cm in its provenance (made by "
                         "`ipao generate`?)")
-    bm = beam_model if beam_model is not None else load_default_beam_model()
+    shifters = range_shifters_of(meta.provenance, len(meta.field_angles_deg), f"--spots-from {src}")
+    if str(meta.provenance.get("stage", "")) == "import":
+        raise IpaoError(f"--spots-from {src}: an imported patient; its pull maps are the "
+                        "import's registration, which the file does not keep: run `ipao import "
+                        "... --engine mcsquare` (docs/method.md §4.2)")
     phantom = _rebuild_phantom(meta, src)
-    grid = Grid(tuple(meta.grid_shape), float(meta.voxel_size_cm), tuple(meta.origin_cm))
-    spots = subset_spots(meta.spots, keep)
+    materials = read_materials(install.materials_dir, ["Water", *(n for n, _ in DEFAULT_BANDS)])
+    grid = _grid_of(meta)
+
+    def ct_of(ph):
+        return phantom_ct(np.asarray(meta.density[ph], np.float32), grid, hu_calibration,
+                          materials)
+
+    prov = {k: v for k, v in meta.provenance.items()
+            if k not in ("created_utc", "git_commit", "ipao_version", "source_hash", "stage",
+                         "dose_engine_options")}
+    prov.update(spots_from=str(src), spots_from_engine=str(meta.provenance.get("dose_engine",
+                                                                                "pencil-v1")),
+                spots_from_plan=s.plan, spots_from_n_spots=int(meta.n_spots),
+                spots_from_identity=str(meta.provenance.get("created_utc", "")),
+                mc_scanner="stopping power matched per band (ipao validate-dose, docs/method.md "
+                           "§4.3), HU from the file's density by ipao's inverse calibration",
+                mc_pullback="trilinear at Phantom.pull_points(s, reference-phase centres)")
+    source = McSource(meta=meta, spots=subset_spots(meta.spots, keep), cts=ct_of,
+                      pull_points=phantom.pull_points, isocentre_cm=iso, shifters=shifters,
+                      provenance=prov, label=f"plan '{s.plan}' of {s.spots_from}",
+                      rel_cutoff=float(meta.provenance.get("rel_cutoff", DEFAULT_REL_CUTOFF)))
+    return compute_mc_spot_file(source, s, out, install, beam_model, executor, on_unit, t_start)
+
+
+def _grid_of(meta):
+    from ..model.geometry import Grid
+
+    return Grid(tuple(meta.grid_shape), float(meta.voxel_size_cm), tuple(meta.origin_cm))
+
+
+def compute_mc_spot_file(source: McSource, s: McSettings, out: str | Path, install,
+                         beam_model=None, executor=None, on_unit=None,
+                         t_start: float | None = None) -> McReport:
+    """The MC spot file of ``source`` (:class:`McSource`): the units (phase, field, batch of
+    spots), run (unless cached) here or through ``executor``, gathered from the cache and
+    written atomically at ``out``, with the ``mc_*`` statistics in its provenance (module
+    docstring). Shared by the phantom's path (:func:`generate_mc_spot_data`) and the import's
+    (:func:`ipao.dicom.spot_import.import_dicom` with ``mc``)."""
+    from ..core.progress import progress_bar
+    from ..core.provenance import provenance
+    from ..core.store import SpotData, write_spot_data
+    from ..dose import load_default_beam_model
+
+    t_start = time.perf_counter() if t_start is None else t_start
+    meta, spots = source.meta, source.spots
+    bm = beam_model if beam_model is not None else load_default_beam_model()
+    grid = _grid_of(meta)
     n_phases = meta.density.shape[0]
     phases = tuple(range(n_phases)) if s.phases is None else tuple(s.phases)
-    materials = read_materials(install.materials_dir, ["Water", *(n for n, _ in DEFAULT_BANDS)])
-    hu_cal = hu_calibration
     angles = np.asarray(meta.field_angles_deg, float)
-    rel_cutoff = float(meta.provenance.get("rel_cutoff", DEFAULT_REL_CUTOFF))
+    iso = tuple(source.isocentre_cm)
+    rel_cutoff = float(source.rel_cutoff)
     cache_dir = Path(s.cache_dir)
+
+    def ct_of(ph):
+        return source.cts(ph) if callable(source.cts) else source.cts[ph]
 
     # -- the units: (phase, field, batch of the field's spots)
     cts, pulls, digests = {}, {}, {}
     jobs: list[tuple[UnitJob, str]] = []
     for ph in phases:
-        cts[ph] = phantom_ct(np.asarray(meta.density[ph], np.float32), grid, hu_cal, materials)
-        pulls[ph] = trilinear_matrix(grid, phantom.pull_points(ph, grid.centres(meta.voxel_index)))
+        cts[ph] = ct_of(ph)
+        pulls[ph] = trilinear_matrix(grid, source.pull_points(ph, grid.centres(meta.voxel_index)))
         digests[ph] = _pull_digest(pulls[ph])
         for f in range(len(angles)):
             sel = np.flatnonzero(spots.field == f)
@@ -229,7 +299,7 @@ def generate_mc_spot_data(settings: McSettings, out: str | Path, hu_calibration,
                 idx = sel[start:start + s.batch_spots]
                 unit = Unit(ph, f, b, idx, unit_seed(s.seed, ph, f, b))
                 job = _job(unit, s, install, bm, cts[ph], grid, angles[f], iso, spots,
-                           pulls[ph], rel_cutoff, cache_dir)
+                           pulls[ph], rel_cutoff, cache_dir, source.shifters[f])
                 jobs.append((job, unit_key(job, digests[ph])))
     # the noise estimate: a few spots of the reference phase run twice on the grid
     ref = int(meta.reference_phase)
@@ -243,7 +313,7 @@ def generate_mc_spot_data(settings: McSettings, out: str | Path, hu_calibration,
             for kind in (1, 2):
                 unit = Unit(ref, int(f), 0, idx, unit_seed(s.seed, ref, int(f), 0, kind), kind)
                 job = _job(unit, s, install, bm, cts[ref], grid, angles[f], iso, spots, None,
-                           rel_cutoff, cache_dir)
+                           rel_cutoff, cache_dir, source.shifters[int(f)])
                 noise_jobs.append((job, unit_key(job, "grid")))
     all_jobs = jobs + noise_jobs
     report = McReport(path=None, n_spots=len(spots), n_units=len(jobs))
@@ -290,10 +360,8 @@ def generate_mc_spot_data(settings: McSettings, out: str | Path, hu_calibration,
             report.nnz.append(int(mat.nnz))
             yield mat
 
-    prov = {k: v for k, v in meta.provenance.items()
-            if k not in ("created_utc", "git_commit", "ipao_version", "source_hash", "stage",
-                         "dose_engine_options")}
-    prov.update(_provenance(s, install, src, plan, keep, meta, report))
+    prov = dict(source.provenance)
+    prov.update(_provenance(s, install, report, source.shifters))
     data = SpotData(
         name=meta.name, grid_shape=tuple(meta.grid_shape), voxel_size_cm=float(meta.voxel_size_cm),
         origin_cm=tuple(meta.origin_cm), voxel_index=meta.voxel_index,
@@ -310,19 +378,21 @@ def generate_mc_spot_data(settings: McSettings, out: str | Path, hu_calibration,
     report.path = Path(path)
     report.mc_seconds = float(sum(m.get("seconds", 0.0) for m in unit_meta))
     report.total_seconds = time.perf_counter() - t_start
-    report.lines = _report_lines(report, s, data)
+    report.lines = _report_lines(report, source.label, s, data)
     return report
 
 
 def _job(unit: Unit, s: McSettings, install, bm, ct, grid, angle, iso, spots, pull, rel_cutoff,
-         cache_dir) -> UnitJob:
+         cache_dir, shifter=(0.0, 30.0)) -> UnitJob:
     idx = unit.spots
+    wet, dist = shifter
     return UnitJob(unit=unit, mcsquare_dir=str(install.root), beam_model=bm, hu=ct.hu,
                    calibration=ct.calibration, grid=grid, gantry_deg=float(angle),
                    isocentre_cm=tuple(iso), energy_mev=spots.energy_mev[idx],
                    y_cm=spots.y_cm[idx], z_cm=spots.z_cm[idx], primaries=int(s.primaries),
                    threads=int(s.threads), pull=pull, rel_cutoff=float(rel_cutoff),
-                   cache_dir=str(cache_dir))
+                   cache_dir=str(cache_dir), range_shifter_wet_cm=float(wet),
+                   range_shifter_distance_cm=float(dist))
 
 
 def _execute(todo: list, executor=None):
@@ -337,14 +407,14 @@ def _execute(todo: list, executor=None):
         yield run_unit(job, key)
 
 
-def _provenance(s: McSettings, install, src: Path, plan, keep, meta, report: McReport) -> dict:
+def _provenance(s: McSettings, install, report: McReport, shifters) -> dict:
+    rs = any(w > 0 for w, _ in shifters)
     return {"stage": "generate", "dose_engine": ENGINE,
             "dose_engine_options": (f"primaries_per_spot={int(s.primaries)},"
                                     f"batch_spots={int(s.batch_spots)},beamlet_mode=1"),
-            "spots_from": str(src), "spots_from_engine": str(meta.provenance.get("dose_engine",
-                                                                                  "pencil-v1")),
-            "spots_from_plan": s.plan, "spots_from_n_spots": int(meta.n_spots),
-            "spots_from_identity": str(meta.provenance.get("created_utc", "")),
+            "mc_range_shifter": ("MCsquare's own slab per field: Water at 1 g/cm3, the file's "
+                                 "range_shifter_wet_cm at range_shifter_distance_cm "
+                                 "(docs/method.md §4.3)") if rs else None,
             "mc_engine": "MCsquare", "mc_version": install.version,
             "mc_binary": install.binary.name, "mc_primaries_per_spot": int(s.primaries),
             "mc_seed": int(s.seed),
@@ -352,9 +422,6 @@ def _provenance(s: McSettings, install, src: Path, plan, keep, meta, report: McR
                             "7919*(((phase*16+field)*4096+batch)*4+kind)) mod 2147483645",
             "mc_threads": int(s.threads), "mc_batch_spots": int(s.batch_spots),
             "mc_executor": f"dask {s.scheduler}" if s.scheduler else "local, one unit at a time",
-            "mc_scanner": "stopping power matched per band (ipao validate-dose, docs/method.md "
-                          "§4.3)",
-            "mc_pullback": "trilinear at Phantom.pull_points(s, reference-phase centres)",
             "mc_noise_spots": int(len(report.noise)),
             "mc_noise_rel_half_max": float(np.nanmedian(report.noise)) if report.noise else None,
             "mc_noise_rel_half_max_by_spot": ",".join(f"{v:.4f}" for v in report.noise) or None,
@@ -371,10 +438,10 @@ def _unit_provenance(unit_meta: list[dict]) -> dict:
                                           for m in unit_meta))}
 
 
-def _report_lines(report: McReport, s: McSettings, data) -> list[str]:
+def _report_lines(report: McReport, label: str, s: McSettings, data) -> list[str]:
     noise = np.asarray(report.noise, float)
-    lines = [f"MC spot data {data.name}: {report.n_spots} spots (plan '{s.plan}' of "
-             f"{s.spots_from}), {report.n_units} units ({report.units_cached} from the cache), "
+    lines = [f"MC spot data {data.name}: {report.n_spots} spots ({label}), "
+             f"{report.n_units} units ({report.units_cached} from the cache), "
              f"{s.primaries} primaries per spot",
              f"  MCsquare time {report.mc_seconds:.0f} s (sum over units), total "
              f"{report.total_seconds:.0f} s"]
