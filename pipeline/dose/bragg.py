@@ -71,6 +71,7 @@ def bortfeld_idd(
     beta: float = BETA_NUCLEAR,
     gamma: float = GAMMA_LOCAL,
     epsilon: float = 0.0,
+    part: str = "total",
 ) -> np.ndarray:
     """Laterally integrated depth dose per proton in water (Bortfeld 1997).
 
@@ -85,12 +86,19 @@ def bortfeld_idd(
     beta, gamma, epsilon : float
         Bortfeld's nuclear fluence-loss slope (1/cm), locally deposited fraction of nuclear
         energy loss, and fraction of low-energy primaries.
+    part : {"total", "nuclear"}
+        ``"nuclear"``: only the locally deposited energy of non-elastic nuclear interactions
+        (the ``gamma`` terms of eqs. 26 and 29), which the engine's nuclear halo spreads
+        laterally (:mod:`ipao.dose.influence_v2`); the rest is the primaries' electromagnetic
+        stopping. ``"total"``: both.
 
     Returns
     -------
     ndarray
         Laterally integrated dose, Gy·cm² per proton, same shape as ``depth_cm``.
     """
+    if part not in ("total", "nuclear"):
+        raise ValueError(f"part must be 'total' or 'nuclear', got {part!r}")
     z = np.asarray(depth_cm, dtype=float)
     p = BORTFELD_P
     r0 = float(csda_range_cm(energy_mev))
@@ -104,15 +112,21 @@ def bortfeld_idd(
     # shallow side: the unstraggled curve (eq. 26) is the large-zeta limit of eq. 29
     far = inside & (zeta > _ZETA_SWITCH)
     x = r0 - z[far]
-    out[far] = norm * (
-        x ** (1.0 / p - 1.0) + (beta + gamma * beta * p + epsilon * p / r0) * x ** (1.0 / p)
-    )
+    if part == "total":
+        out[far] = norm * (
+            x ** (1.0 / p - 1.0) + (beta + gamma * beta * p + epsilon * p / r0) * x ** (1.0 / p)
+        )
+    else:
+        out[far] = norm * gamma * beta * p * x ** (1.0 / p)
 
     near = inside & (np.abs(zeta) <= _ZETA_SWITCH)
     zn = zeta[near]
     d1, _ = pbdv(-1.0 / p, -zn)
     d2, _ = pbdv(-1.0 / p - 1.0, -zn)
     pref = np.exp(-0.25 * zn * zn) * sigma ** (1.0 / p) * gamma_fn(1.0 / p) / np.sqrt(2.0 * np.pi)
-    val = norm * pref * (d1 / sigma + (beta / p + gamma * beta + epsilon / r0) * d2)
+    if part == "total":
+        val = norm * pref * (d1 / sigma + (beta / p + gamma * beta + epsilon / r0) * d2)
+    else:
+        val = norm * pref * gamma * beta * d2
     out[near] = np.where(np.isfinite(val), np.maximum(val, 0.0), 0.0)
     return out * MEV_PER_G_TO_GY

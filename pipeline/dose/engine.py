@@ -33,7 +33,7 @@ import numpy as np
 from ..core.errors import ConfigError
 
 #: Engine names ``ipao generate --engine`` accepts.
-ENGINES = ("pencil-v1", "pencil-v2", "pencil-v2-sub")
+ENGINES = ("pencil-v1", "pencil-v2", "pencil-v2-sub", "pencil-v2-halo")
 #: The engine of the published results and the default of ``ipao generate`` and ``ipao import``.
 DEFAULT_ENGINE = "pencil-v2"
 
@@ -47,10 +47,16 @@ class EngineOptions:
     voxel_mean: bool = False
     sub_beams: int = 1
     sub_beam_fraction: float = 0.25
+    # nuclear halo: sigma_n / R0 (0: none); Bortfeld's nuclear part of the depth dose on a
+    # Gaussian wider by sigma_n^2 (results/notes/nuclear-halo-expectation.md)
+    nuclear_halo: float = 0.0
 
     def __post_init__(self) -> None:
         if int(self.sub_beams) != self.sub_beams or not 1 <= self.sub_beams <= 9:
             raise ConfigError(f"engine: sub_beams must be an integer in 1-9, got {self.sub_beams}")
+        if not 0.0 <= self.nuclear_halo <= 1.0:
+            raise ConfigError("engine: nuclear_halo (sigma_n over the CSDA range) must be in "
+                              f"[0, 1], got {self.nuclear_halo}")
         if not 0.0 < self.sub_beam_fraction < 1.0:
             raise ConfigError("engine: sub_beam_fraction must be in (0, 1), got "
                               f"{self.sub_beam_fraction}")
@@ -58,15 +64,16 @@ class EngineOptions:
     @property
     def is_v1(self) -> bool:
         """True when nothing differs from ``pencil-v1``."""
-        return not (self.geometric_mcs or self.voxel_mean or self.sub_beams > 1)
+        return not (self.geometric_mcs or self.voxel_mean or self.sub_beams > 1
+                    or self.nuclear_halo > 0)
 
     def provenance(self) -> dict:
         """Keys for a spot file's provenance."""
-        return {"dose_engine": self.name,
-                "dose_engine_options": (f"geometric_mcs={int(self.geometric_mcs)},"
-                                        f"voxel_mean={int(self.voxel_mean)},"
-                                        f"sub_beams={self.sub_beams},"
-                                        f"sub_beam_fraction={self.sub_beam_fraction:g}")}
+        opts = (f"geometric_mcs={int(self.geometric_mcs)},voxel_mean={int(self.voxel_mean)},"
+                f"sub_beams={self.sub_beams},sub_beam_fraction={self.sub_beam_fraction:g}")
+        if self.nuclear_halo > 0:   # only then: the files made without a halo keep their record
+            opts += f",nuclear_halo={self.nuclear_halo:g}"
+        return {"dose_engine": self.name, "dose_engine_options": opts}
 
     def with_(self, **changes) -> EngineOptions:
         """A copy with some options changed (named ``<name>+custom`` unless given)."""
@@ -83,6 +90,10 @@ _PRESETS = {
     # phantom (up to -7.5 %); results/notes/engine-vs-mc.md
     "pencil-v2-sub": EngineOptions("pencil-v2-sub", geometric_mcs=True, voxel_mean=True,
                                    sub_beams=3),
+    # v2 with Bortfeld's nuclear part on a halo sigma_n = 0.10 R0 wider, sigma_n commissioned
+    # in water against MCsquare (results/notes/nuclear-halo.md); offered for measurement
+    "pencil-v2-halo": EngineOptions("pencil-v2-halo", geometric_mcs=True, voxel_mean=True,
+                                    nuclear_halo=0.10),
 }
 
 

@@ -78,7 +78,7 @@ def _depth_dose(w, b, step, idd, cum, nlen):
 @nb.njit(cache=True, parallel=True)
 def _layer_pass(pu, pw, wepl, tq, dpt, box, order, cell_start, ncu, ncw, u0, w0, cell,
                 sy, sz, offy, offz, wt, sub_s2, vox, use_prof, prof_w, prof_d,
-                radius, step, idd, cum, smcs2, nlen, nmu, rel_cutoff, mode,
+                radius, step, idd, cum, smcs2, nlen, nmu, rel_cutoff, nidd, ncum, sn2, mode,
                 spot_max, counts, indptr, indices, data):
     """One pass over one energy layer's spots (modes as :func:`ipao.dose.influence._spot_pass`,
     whose search and fill this repeats: v1's kernel is left as it is so that ``pencil-v1``
@@ -132,8 +132,16 @@ def _layer_pass(pu, pw, wepl, tq, dpt, box, order, cell_start, ncu, ncw, u0, w0,
                         s2 = sub_s2 + sm + vox
                         ry = dy - offy[j]
                         rz = dz - offz[j]
-                        v += wt[j] * dd * math.exp(-(ry * ry + rz * rz) / (2.0 * s2)) / (
-                            2.0 * math.pi * s2)
+                        r2 = ry * ry + rz * rz
+                        if sn2 > 0.0:
+                            # nuclear halo: Bortfeld's nuclear part on a Gaussian wider by sn2
+                            dn = _depth_dose(wj, box[p], step, nidd, ncum, nlen)
+                            sh = s2 + sn2
+                            v += wt[j] * ((dd - dn) * math.exp(-r2 / (2.0 * s2)) / (
+                                2.0 * math.pi * s2) + dn * math.exp(-r2 / (2.0 * sh)) / (
+                                2.0 * math.pi * sh))
+                        else:
+                            v += wt[j] * dd * math.exp(-r2 / (2.0 * s2)) / (2.0 * math.pi * s2)
                     v *= nmu
                     if mode == 0:
                         if v > vmax:
@@ -155,6 +163,22 @@ def _layer_pass(pu, pw, wepl, tq, dpt, box, order, cell_start, ncu, ncw, u0, w0,
             vals = data[a:b][perm].copy()
             indices[a:b] = rows
             data[a:b] = vals
+
+
+def _halo_reach_cm(t, s2_floor: float, s2max: float, sn2: float, rel_cutoff: float) -> float:
+    """Radius (cm) beyond which the nuclear halo of table ``t`` is below ``rel_cutoff`` of any
+    spot's maximum, bounded from above: the halo's largest areal density (its narrowest width,
+    ``s2_floor + sigma_MCS^2 + sn2``) against the smallest maximum a spot can have (the
+    entrance depth dose on the core's widest width ``s2max``, which includes the lung's excess:
+    a spot whose peak lies beyond the grid has only its plateau there), at the widest halo
+    ``s2max + sn2``."""
+    smcs2 = np.asarray(t.sigma_mcs_cm, float) ** 2
+    halo_peak = float(np.max(t.nuclear_idd_gy_cm2 / (s2_floor + smcs2 + sn2)))
+    core_peak = float(t.idd_gy_cm2[0]) / s2max
+    ratio = halo_peak / (core_peak * rel_cutoff)
+    if ratio <= 1.0:
+        return 0.0
+    return math.sqrt((s2max + sn2) * 2.0 * math.log(ratio))
 
 
 def field_dose_influence_v2(rsp: np.ndarray, grid: Grid, gantry_deg: float, isocentre_cm,
@@ -250,14 +274,19 @@ def field_dose_influence_v2(rsp: np.ndarray, grid: Grid, gantry_deg: float, isoc
         del ex
         smcs2 = np.ascontiguousarray(t.sigma_mcs_cm**2)
         s2max = sub_s2 + float(smcs2.max()) + dmax + vox
+        sn2 = (opts.nuclear_halo * float(t.csda_range_cm)) ** 2
         if kfac is not None:
-            radius = math.sqrt(s2max) * kfac + float(np.sqrt(offy**2 + offz**2).max()) + 1e-6
+            reach = math.sqrt(s2max) * kfac
+            if sn2 > 0.0:
+                reach = max(reach, _halo_reach_cm(t, sub_s2 + vox, s2max, sn2, rel_cutoff))
+            radius = reach + float(np.sqrt(offy**2 + offz**2).max()) + 1e-6
         else:
             radius = _NO_CUTOFF_RADIUS_CM
         args = (pu, pw, wepl, tq, dpt, box, order, cell_start, ncu, ncw, u0, w0, cell,
                 ysel, zsel, offy, offz, gwt, sub_s2, vox, use_prof, prof_w, prof_d,
                 radius, TABLE_STEP_CM, t.idd_gy_cm2, t.idd_cumulative, smcs2,
-                len(t.idd_gy_cm2), float(nmu_all[ie]), float(rel_cutoff))
+                len(t.idd_gy_cm2), float(nmu_all[ie]), float(rel_cutoff),
+                t.nuclear_idd_gy_cm2, t.nuclear_cumulative, float(sn2))
         ng = len(sel)
         spot_max = np.zeros(ng)
         counts = np.zeros(ng, dtype=np.int64)

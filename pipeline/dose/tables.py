@@ -48,6 +48,10 @@ class PencilBeamTable:
         (:func:`ipao.dose.lateral.mcs_moments_on_grid`), for the engine ``pencil-v2``.
     idd_cumulative : ndarray, shape (n,)
         ``∫_0^z IDD dz'`` (trapezoid on the table grid), Gy·cm³ per proton, for depth averages.
+    nuclear_idd_gy_cm2, nuclear_cumulative : ndarray, shape (n,)
+        The part of ``idd_gy_cm2`` (and of its cumulative) that is the locally deposited energy
+        of non-elastic nuclear interactions (:func:`ipao.dose.bragg.bortfeld_idd`,
+        ``part="nuclear"``), which the nuclear halo of ``pencil-v2-halo`` spreads laterally.
     """
 
     energy_mev: float
@@ -59,6 +63,8 @@ class PencilBeamTable:
     csda_range_cm: float
     mcs_moments: np.ndarray | None = None
     idd_cumulative: np.ndarray | None = None
+    nuclear_idd_gy_cm2: np.ndarray | None = None
+    nuclear_cumulative: np.ndarray | None = None
 
     @property
     def depth_cm(self) -> np.ndarray:
@@ -100,7 +106,9 @@ def _build(energy_mev: float, sigma_e_mev: float, sigma_air_cm: float) -> Pencil
     smcs = sigma_mcs_on_grid(z, energy_mev)
     moments = mcs_moments_on_grid(z, energy_mev)
     cum = np.concatenate([[0.0], np.cumsum(0.5 * TABLE_STEP_CM * (idd[1:] + idd[:-1]))])
-    for a in (idd, smcs, moments, cum):
+    nuc = bortfeld_idd(z, energy_mev, sigma_e_mev, part="nuclear")
+    ncum = np.concatenate([[0.0], np.cumsum(0.5 * TABLE_STEP_CM * (nuc[1:] + nuc[:-1]))])
+    for a in (idd, smcs, moments, cum, nuc, ncum):
         a.setflags(write=False)
     return PencilBeamTable(
         energy_mev=energy_mev,
@@ -112,6 +120,8 @@ def _build(energy_mev: float, sigma_e_mev: float, sigma_air_cm: float) -> Pencil
         csda_range_cm=r0,
         mcs_moments=moments,
         idd_cumulative=cum,
+        nuclear_idd_gy_cm2=nuc,
+        nuclear_cumulative=ncum,
     )
 
 
