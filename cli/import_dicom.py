@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from ipao.cli.common import user_errors
+from ipao.core.errors import IpaoError
 
 
 @user_errors
@@ -36,14 +37,55 @@ def import_dicom(
         help="Also compute the dose of the same spots under setup and range errors (names or "
              "sets as for ipao generate --uncertainty: x+3mm, range-3.5%, lung), one sidecar "
              "each in <name>.uncertainty/, with the registration of this run."),
+    engine: str = typer.Option(
+        None, "--engine",
+        help="mcsquare: also compute every spot's dose with MCsquare (beamlets) on every phase, "
+             "on this 4DCT's own CT numbers and HU calibration, pulled back through this run's "
+             "registration, each field's range shifter MCsquare's own -> <name>-mcsquare.h5 "
+             "(with --plan: the plan's spots). docs/method.md §4.2."),
+    primaries: float = typer.Option(
+        5000, "--primaries-per-spot", help="--engine mcsquare: MCsquare primaries per spot."),
+    batch_spots: int = typer.Option(
+        128, "--batch-spots", help="--engine mcsquare: spots per MCsquare run (one work unit per "
+                                   "phase, field and batch; each cached, so a killed run resumes)."),
+    threads: int = typer.Option(
+        None, "--threads", help="--engine mcsquare: MCsquare threads per run (default: the local "
+                                "cores)."),
+    scheduler: str = typer.Option(
+        None, "--scheduler", help="--engine mcsquare: run the units on this Dask scheduler "
+                                  "(tcp://host:port; a shared file system for --mc-cache)."),
+    seed: int = typer.Option(1, "--seed", help="--engine mcsquare: the seed every unit's "
+                                               "RNG_Seed derives from."),
+    mc_cache: Path = typer.Option(
+        Path("data/mc-cache"), "--mc-cache", help="--engine mcsquare: where finished units are "
+                                                  "kept (resume)."),
+    mcsquare: Path = typer.Option(
+        None, "--mcsquare", help="--engine mcsquare: the MCsquare directory (default "
+                                 "$IPAO_MCSQUARE, else ./.mcsquare; `make mc-env`)."),
 ) -> None:
     """Import a patient's 4DCT: check the DICOM, map the ROIs, register the reference phase to
     every phase, build the plan geometry and the 10 dose matrices, write <name>.h5 (layout:
     docs/data-format.md). Bad input is refused in one line and nothing is written."""
     from ipao.core.config import output_data_dir
-    from ipao.core.errors import IpaoError
     from ipao.dicom.spot_import import import_dicom as run
 
+    mc = None
+    if engine is not None:
+        import math
+        import os
+
+        from ipao.dose.mc_spot_data import ENGINE, McSettings
+        if engine != ENGINE:
+            raise IpaoError(f"--engine {engine}: the import computes with ipao's analytical "
+                            f"engine; --engine {ENGINE} adds the Monte Carlo spot file")
+        if not (math.isfinite(primaries) and primaries == int(primaries)):
+            raise IpaoError(f"--primaries-per-spot must be a whole number, got {primaries}")
+        mc = McSettings(spots_from=Path("-"), plan="-", primaries=int(primaries),
+                        batch_spots=batch_spots, threads=threads or (os.cpu_count() or 1),
+                        seed=seed, scheduler=scheduler, cache_dir=mc_cache, mcsquare_dir=mcsquare,
+                        progress=not quiet)
+    elif scheduler is not None:
+        raise IpaoError("--scheduler is for --engine mcsquare")
     errors = []
     if uncertainty.strip():
         from ipao.dose.uncertainty import scenario_list
@@ -56,8 +98,25 @@ def import_dicom(
         from ipao.dose import BeamModel
         bm = BeamModel.from_toml(beam_model)
     progress = None if quiet else (lambda line: typer.echo(line))
-    # what was left out or chosen for the user is said even with --quiet
-    _, report = run(dicom, patient, out, import_toml=config, calibration=calibration,
-                    beam_model=bm, progress=progress, warn=lambda line: typer.echo(f"note: {line}"),
-                    rt_plan=plan, errors=errors)
+    executor = None
+    if mc is not None and scheduler:
+        from ipao.evaluate.dask_executor import DaskExecutor
+        executor = DaskExecutor(scheduler=scheduler)
+    import signal
+
+    def _stop(signum, frame):  # a kill ends MCsquare and cleans its scratch; units done stay
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, _stop) if mc is not None else None
+    try:
+        # what was left out or chosen for the user is said even with --quiet
+        _, report = run(dicom, patient, out, import_toml=config, calibration=calibration,
+                        beam_model=bm, progress=progress,
+                        warn=lambda line: typer.echo(f"note: {line}"),
+                        rt_plan=plan, errors=errors, mc=mc, mc_executor=executor)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+        if executor is not None:
+            executor.close()
     typer.echo(report.format_report(registration=quiet))  # else the log has printed it

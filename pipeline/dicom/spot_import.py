@@ -13,7 +13,14 @@
    ROIs, each phase's dose pulled back through its registration;
 4. :func:`ipao.core.store.write_spot_data` writes the file atomically, with provenance: the
    Study, Series and SOP Instance UIDs, a SHA-256 per series and of the structure set, the
-   calibration, the registration's parameters and quality, and no patient name or id.
+   calibration, the registration's parameters and quality, and no patient name or id;
+5. with ``mc`` (``ipao import --engine mcsquare``), MCsquare's beamlets of the same spots on
+   every phase into ``<name>-mcsquare.h5`` (:func:`ipao.dose.mc_spot_data.compute_mc_spot_file`,
+   the phantom path's units, cache and statistics): each phase's CT is the import's own CT
+   numbers on the dose grid with the stopping-power matched tables of its HU calibration
+   (:func:`ipao.dose.mcsquare.hu_ct`), the pull-back is this run's registration, each field's
+   range shifter is MCsquare's own slab. It runs here because the registration exists only in
+   this run (the spot file does not keep the pull maps).
 
 The patient TOML (``data/patients/example.toml``, each key commented): ``name`` (the
 output's stem), ``[patient]`` with ``mean_period_s`` and ``sd_period_s`` (the breathing
@@ -176,6 +183,8 @@ class ImportReport:
     seconds: dict = field(default_factory=dict)
     file_bytes: int = 0
     patient: ImportedPatient | None = None   # the anatomy and registration, for tests
+    mc_path: Path | None = None              # the MC spot file (--engine mcsquare)
+    mc_lines: list = field(default_factory=list)
 
     def format_report(self, registration: bool = True) -> str:
         """The final report; ``registration``: with the per-phase registration lines (leave
@@ -198,6 +207,7 @@ class ImportReport:
         if self.path is not None:
             lines.append(f"  wrote {self.path} ({self.file_bytes / 1e6:.1f} MB) in "
                          + ", ".join(f"{k} {v:.1f} s" for k, v in self.seconds.items()))
+        lines.extend(self.mc_lines)
         return "\n".join(lines)
 
 
@@ -225,7 +235,8 @@ def import_dose_rows(patient: ImportedPatient) -> tuple[np.ndarray, dict[str, np
 def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str | Path,
                  import_toml: str | Path | None = None, calibration: str | Path | None = None,
                  beam_model=None, progress=None, warn=None,
-                 rt_plan: str | Path | None = None, errors=()) -> tuple[Path, ImportReport]:
+                 rt_plan: str | Path | None = None, errors=(), mc=None,
+                 mc_executor=None) -> tuple[Path, ImportReport]:
     """Read, check, register, plan and compute; write ``<out_dir>/<name>.h5`` (module
     docstring). ``rt_plan``: an RT Ion Plan file (``"auto"``: the one in ``dicom_dir``) whose
     spots become the file's and whose MU its start plan ``imported``
@@ -233,7 +244,12 @@ def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str |
     called with each line about input left out or chosen for the user (degenerate contours,
     phase-less series, phantom-only keys, range shifters; default: ``progress``). ``errors``:
     setup / range error scenarios (:mod:`ipao.dose.uncertainty`) whose perturbed dose is
-    computed with this run's registration and stored beside the file (docs/data-format.md)."""
+    computed with this run's registration and stored beside the file (docs/data-format.md).
+    ``mc``: :class:`ipao.dose.mc_spot_data.McSettings` (its ``spots_from`` and ``plan`` unused)
+    to also write ``<out_dir>/<name>-mcsquare.h5``, MCsquare's beamlets of every spot on every
+    phase (module docstring, step 5; ``mc_executor`` as for
+    :func:`ipao.dose.mc_spot_data.compute_mc_spot_file`); MCsquare's presence, the MC numbers
+    and both outputs are checked before anything is read."""
     from ..core.atomic import check_output_path
     from ..core.provenance import provenance
     from ..core.store import SpotData, write_spot_data
@@ -255,6 +271,16 @@ def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str |
     bm = beam_model if beam_model is not None else load_default_beam_model()
     out = Path(out_dir) / f"{settings.name}.h5"
     check_output_path(out, inputs=[patient_toml, import_toml, calibration], what="spot-data file")
+    mc_install = mc_out = None
+    if mc is not None:
+        from ..dose.mc_spot_data import ENGINE, check_numbers
+        from ..dose.mcsquare import find_mcsquare
+
+        check_numbers(mc)
+        mc_install = find_mcsquare(mc.mcsquare_dir)   # one line when absent, before any reading
+        mc_out = Path(out_dir) / f"{settings.name}-{ENGINE}.h5"
+        check_output_path(mc_out, inputs=[patient_toml, import_toml, calibration, out],
+                          what="MC spot-data file")
     ct = read_4dct(dicom_dir, settings.phases)
     # said once the checks have passed: a refusal stays one line
     pending = settings.notes + ct.notes
@@ -284,6 +310,7 @@ def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str |
     for line in pending:
         note(line)
     t_read = time.perf_counter()
+    hu_phases = patient.hu   # the CT numbers on the dose grid (the registration drops them)
     say("registering the reference phase to every phase")
     register_imported_patient(patient, settings.registration,
                               progress=lambda q: say(f"  registration {q.line()}"))
@@ -394,4 +421,47 @@ def import_dicom(dicom_dir: str | Path, patient_toml: str | Path, out_dir: str |
     t_end = time.perf_counter()
     report.seconds = {"read + checks": t_read - t0, "registration": t_reg - t_read,
                       "plan + dose": t_end - t_reg}
+    if mc is not None:
+        say(f"MCsquare: {len(data.spots.field)} spots x {N_PHASES} phases, {mc.primaries} "
+            f"primaries per spot -> {mc_out}")
+        mc_report = _import_mc(mc, mc_install, mc_out, data, Path(path), patient, plan, hu_phases,
+                               cal, bm, ion is not None, mc_executor)
+        report.mc_path = mc_report.path
+        report.mc_lines = mc_report.lines
+        report.seconds["Monte Carlo"] = time.perf_counter() - t_end
     return Path(path), report
+
+
+def _import_mc(mc, install, mc_out: Path, data, path: Path, patient, plan, hu_phases, cal, bm,
+               from_rt_plan: bool, executor=None):
+    """MCsquare's beamlets of the import's spots on every phase (module docstring, step 5)."""
+    from ..dose.mc_spot_data import McSource, compute_mc_spot_file
+    from ..dose.mcsquare import hu_ct
+    from ..dose.mcsquare_io import DEFAULT_BANDS, read_materials
+
+    materials = read_materials(install.materials_dir, ["Water", *(n for n, _ in DEFAULT_BANDS)])
+    grid = patient.grid
+
+    def ct_of(s):
+        return hu_ct(hu_phases[s], grid, cal, materials, name=f"phase{s}")
+
+    wets = plan.range_shifter_wet_cm if plan.range_shifter_wet_cm is not None \
+        else np.zeros(len(plan.gantry_deg))
+    dist = float(plan.config.range_shifter_distance_cm)
+    prov = {k: v for k, v in data.provenance.items()
+            if k not in ("created_utc", "git_commit", "ipao_version", "source_hash",
+                         "dose_engine", "dose_engine_options")}
+    prov.update(spots_from=str(path), spots_from_engine="the import's analytical engine",
+                spots_from_plan="imported" if from_rt_plan else "all spots of the import",
+                spots_from_n_spots=int(len(data.spots.field)),
+                spots_from_identity=str(data.provenance.get("created_utc", "")),
+                mc_scanner=f"stopping power matched per band on the import's own CT numbers "
+                           f"(its HU calibration '{cal.name}', docs/method.md §4.3)",
+                mc_pullback="trilinear at the import's registration pull points")
+    source = McSource(meta=data, spots=data.spots, cts=ct_of, pull_points=patient.pull_points,
+                      isocentre_cm=tuple(float(v) for v in plan.isocentre_cm),
+                      shifters=[(float(w), dist) for w in wets], provenance=prov,
+                      label=("the imported plan's" if from_rt_plan else "every spot of the "
+                             "import") + f", {path.name}",
+                      rel_cutoff=float(data.provenance.get("rel_cutoff", 3e-4)))
+    return compute_mc_spot_file(source, mc, mc_out, install, bm, executor)

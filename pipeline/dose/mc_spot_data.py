@@ -114,16 +114,21 @@ def mc_output_path(spots_from: str | Path, out_dir: str | Path) -> Path:
     return Path(out_dir) / f"{stem}-{ENGINE}.h5"
 
 
-def check_settings(s: McSettings) -> None:
-    """One-line errors for settings that cannot run (before anything is built or run)."""
-    from ..core.store import list_plans
-
+def check_numbers(s: McSettings) -> None:
+    """One-line errors for MC numbers that cannot run (primaries, batch, threads)."""
     if s.primaries < 10:
         raise IpaoError(f"--primaries-per-spot must be at least 10, got {s.primaries}")
     if s.batch_spots < 1:
         raise IpaoError(f"--batch-spots must be at least 1, got {s.batch_spots}")
     if s.threads < 1:
         raise IpaoError(f"--threads must be at least 1, got {s.threads}")
+
+
+def check_settings(s: McSettings) -> None:
+    """One-line errors for settings that cannot run (before anything is built or run)."""
+    from ..core.store import list_plans
+
+    check_numbers(s)
     path = Path(s.spots_from)
     if not path.is_file():
         raise IpaoError(f"--spots-from {path}: spot-data file not found")
@@ -362,6 +367,7 @@ def compute_mc_spot_file(source: McSource, s: McSettings, out: str | Path, insta
 
     prov = dict(source.provenance)
     prov.update(_provenance(s, install, report, source.shifters))
+    prov["stage"] = source.provenance.get("stage", "generate")
     data = SpotData(
         name=meta.name, grid_shape=tuple(meta.grid_shape), voxel_size_cm=float(meta.voxel_size_cm),
         origin_cm=tuple(meta.origin_cm), voxel_index=meta.voxel_index,

@@ -250,6 +250,20 @@ def phantom_ct(density: np.ndarray, grid, hu_calibration, materials: dict[str, M
     return McsquareCT(name="phantom", hu=hu, calibration=cal, grid=grid)
 
 
+def hu_ct(hu: np.ndarray, grid, hu_calibration, materials: dict[str, Material],
+          name: str = "ct", bands=DEFAULT_BANDS,
+          match_energy_mev: float = MATCH_ENERGY_MEV) -> McsquareCT:
+    """A CT's own numbers as MCsquare input (an imported 4DCT's phase on the dose grid):
+    clipped to :data:`HU_RANGE`, with the stopping-power matched scanner tables of the CT's HU
+    calibration ``hu_calibration`` (:func:`matched_calibration`, the import's ``--calibration``),
+    so MCsquare's stopping power is the one ipao's analytical import computes from the same
+    numbers, band by band."""
+    cal = matched_calibration(hu_calibration.rsp, materials, bands, match_energy_mev,
+                              hu_points=hu_calibration.hu)
+    return McsquareCT(name=name, hu=np.clip(np.asarray(hu, np.float32), *HU_RANGE)
+                      .astype(np.float32), calibration=cal, grid=grid)
+
+
 def water_ct(grid, materials: dict[str, Material]) -> McsquareCT:
     """A box of MCsquare's Water (1 g/cm³) on ``grid``."""
     return McsquareCT(name="water", hu=np.zeros(grid.shape, np.float32),
