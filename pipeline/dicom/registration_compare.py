@@ -25,7 +25,9 @@ Rows go to ``<out>/registration_compare.csv`` (rows of an earlier run into the s
 kept unless re-measured: the same phantom, phase and set-up), and ``<out>/summary.md`` is
 re-written from all of them after every row (a stopped run keeps what it measured). When
 ``<out>/expectation.md`` exists (the expectation and the decision rule, written before the
-runs) the summary quotes it first. docs/method.md §11.1, "Which registration".
+runs) the summary quotes it first, and ``<out>/notes.md`` (the reading of the numbers and the
+decision) after the tables; ``--summary-only`` re-writes the summary from the CSV and those
+files without registering. docs/method.md §11.1, "Which registration".
 """
 
 from __future__ import annotations
@@ -47,7 +49,8 @@ SETUPS = {"demons": {}, "sliding": {"sliding_lungs": True}, "bspline": {"method"
 REGIONS = {"itv": "ITV", "heart": "heart", "esophagus": "esophagus",
            "rlung": "right lung outside the ITV", "llung": "left lung outside the ITV",
            "body": "body outside the ROIs"}
-CSV_NAME, SUMMARY_NAME, EXPECTATION_NAME = "registration_compare.csv", "summary.md", "expectation.md"
+CSV_NAME, SUMMARY_NAME = "registration_compare.csv", "summary.md"
+EXPECTATION_NAME, NOTES_NAME = "expectation.md", "notes.md"
 N_PHASES = 10
 
 
@@ -180,10 +183,10 @@ def _cell(row, key: str) -> str:
     return f"{row[f'{key}_mean_mm']:.2f} / {row[f'{key}_p95_mm']:.2f}"
 
 
-def summary_markdown(table, expectation: str | None = None) -> str:
+def summary_markdown(table, expectation: str | None = None, notes: str | None = None) -> str:
     """The summary file: the expectation (if given), a table per phantom and phase (error mean
-    / p95 mm per region, inverse consistency mean / p95 / max, forward wall and CPU time), and
-    the runs (command, git commit, machine, threads)."""
+    / p95 mm per region, inverse consistency mean / p95 / max, forward wall and CPU time), the
+    notes on them (if given) and the runs (command, git commit, machine, threads)."""
     lines = ["# Which registration: set-ups against the phantom's exact deformation", "",
              "Made by `python -m ipao.dicom.registration_compare` (pipeline/dicom/"
              "registration_compare.py); rows in registration_compare.csv.", ""]
@@ -210,12 +213,26 @@ def summary_markdown(table, expectation: str | None = None) -> str:
                          f" | {r['jacobian_min']:.3f} | {r['forward_wall_s']:.0f} / "
                          f"{r['forward_cpu_s']:.0f} | {int(r['sitk_threads'])} |")
         lines.append("")
+    if notes:
+        lines += ["## Reading and decision (written after the runs)", "", notes.strip(), ""]
     lines += ["## Runs", ""]
     cols = ["command", "git_commit", "machine", "finished_utc"]
     for _, r in table.drop_duplicates("command")[cols].iterrows():
         lines.append(f"- `{r['command']}` (git {r['git_commit']}; {r['machine']}; finished "
                      f"{r['finished_utc']})")
     return "\n".join(lines) + "\n"
+
+
+def write_summary(out: Path, table) -> Path:
+    """``<out>/summary.md`` from ``table`` and, if present, ``<out>/expectation.md`` and
+    ``<out>/notes.md``."""
+    from ..core.atomic import atomic_output
+
+    texts = [f.read_text() if f.is_file() else None
+             for f in (out / EXPECTATION_NAME, out / NOTES_NAME)]
+    with atomic_output(out / SUMMARY_NAME) as fh:
+        fh.write(summary_markdown(table, *texts))
+    return out / SUMMARY_NAME
 
 
 def compare_registrations(phantom_name: str, phases: list[int], setups: list[str], out: Path,
@@ -226,7 +243,7 @@ def compare_registrations(phantom_name: str, phases: list[int], setups: list[str
     import pandas as pd
 
     from ..bench import machine
-    from ..core.atomic import atomic_output, write_frame_atomic
+    from ..core.atomic import write_frame_atomic
     from ..core.provenance import git_commit
 
     n_threads = set_threads(threads)
@@ -248,7 +265,6 @@ def compare_registrations(phantom_name: str, phases: list[int], setups: list[str
         mach = machine()
         ident = {"phantom": phantom_name, "command": command, "git_commit": git_commit(),
                  "machine": f"{mach['cpu']}, {mach['cores']} cores", "sitk_threads": n_threads}
-        expectation = out / EXPECTATION_NAME
         for setup in setups:
             cfg = setup_config(settings.registration, setup, bspline_iterations)
             for s in phases:
@@ -265,9 +281,7 @@ def compare_registrations(phantom_name: str, phases: list[int], setups: list[str
                 table = merge_rows(out / CSV_NAME, pd.DataFrame([row]))
                 write_frame_atomic(out / CSV_NAME, table,
                                    "ipao registration_compare; lengths mm, times s")
-                with atomic_output(out / SUMMARY_NAME) as fh:
-                    fh.write(summary_markdown(table, expectation.read_text()
-                                              if expectation.is_file() else None))
+                write_summary(out, table)
     finally:
         if tmp is not None:
             tmp.cleanup()
@@ -287,7 +301,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="SimpleITK threads (default 1)")
     ap.add_argument("--bspline-iterations", type=int, default=None,
                     help="B-spline optimiser iterations on every level (default: the import's)")
+    ap.add_argument("--summary-only", action="store_true",
+                    help="re-write <out>/summary.md from its CSV (and notes) without registering")
     args = ap.parse_args(argv)
+    if args.summary_only:
+        import pandas as pd
+        if not (args.out / CSV_NAME).is_file():
+            print(f"error: {args.out / CSV_NAME}: no such file", file=sys.stderr)
+            return 2
+        print(write_summary(args.out, pd.read_csv(args.out / CSV_NAME, comment="#")))
+        return 0
     from ..core.config import phantom_config_path
     try:
         phantom_config_path(args.phantom)
