@@ -132,6 +132,12 @@ def check_settings(s: McSettings) -> None:
     path = Path(s.spots_from)
     if not path.is_file():
         raise IpaoError(f"--spots-from {path}: spot-data file not found")
+    from ..core.store import read_spot_data
+
+    if str(read_spot_data(path, matrices=False).provenance.get("stage", "")) == "import":
+        raise IpaoError(f"--spots-from {path}: an imported patient; its pull maps are the "
+                        "import's registration, which the file does not keep: run `ipao import "
+                        "... --engine mcsquare` (docs/method.md §4.2)")
     if s.plan not in list_plans(path):
         raise IpaoError(f"--spots-from {path}: no plan '{s.plan}' stored, whose spots MC would "
                         f"compute (run `ipao optimize {path} -m {s.plan}` first)")
@@ -229,10 +235,6 @@ def generate_mc_spot_data(settings: McSettings, out: str | Path, hu_calibration,
         raise IpaoError(f"--spots-from {src}: no isocentre_cm in its provenance (made by "
                         "`ipao generate`?)")
     shifters = range_shifters_of(meta.provenance, len(meta.field_angles_deg), f"--spots-from {src}")
-    if str(meta.provenance.get("stage", "")) == "import":
-        raise IpaoError(f"--spots-from {src}: an imported patient; its pull maps are the "
-                        "import's registration, which the file does not keep: run `ipao import "
-                        "... --engine mcsquare` (docs/method.md §4.2)")
     phantom = _rebuild_phantom(meta, src)
     materials = read_materials(install.materials_dir, ["Water", *(n for n, _ in DEFAULT_BANDS)])
     grid = _grid_of(meta)
