@@ -1,7 +1,8 @@
 """`ipao import --engine mcsquare` (issue 35 item 3): an imported patient's spots computed by
 MCsquare on every phase, on the tiny synthetic 4DCT of tests/dicom_synth.py (24 x 24 x 16
 voxels of 6 mm; on the default machine its shallow tumour gets a range shifter, so the MC path
-carries one). The end-to-end run needs MCsquare (skipped without it); the refusals do not."""
+carries one). The end-to-end run needs MCsquare (skipped without it; slow); the refusals do
+not."""
 
 from __future__ import annotations
 
@@ -94,6 +95,7 @@ def test_generate_refuses_an_imported_file_in_one_line(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.slow   # two imports with MC and a validate-dose: 15 s of CPU, ~20-50 s of wall
 def test_import_computes_mc_spot_data_with_its_ct_registration_and_range_shifter(case):
     """The import writes syn.h5 and syn-mcsquare.h5: the same spots, rows, ROIs and density,
     10 phases of MC beamlets pulled back through the run's registration, the range shifter
@@ -137,6 +139,23 @@ def test_import_computes_mc_spot_data_with_its_ct_registration_and_range_shifter
     again = read_spot_data(case / "out" / "syn-mcsquare.h5")
     for x, y in zip(first, again.dose_influence, strict=True):
         assert (x != y).nnz == 0
+    # validate-dose of the imported file has the range shifter on both sides: ipao's engine
+    # reproduces the stored columns (made with it), MC's spot rows record it
+    import json
+
+    import pandas as pd
+    r = CliRunner().invoke(app, ["validate-dose", str(case / "out" / "syn.h5"), "--no-plan",
+                                 "--spots-per-field", "2", "--primaries", "5000", "--threads",
+                                 "1", "--no-cache", "--mcsquare", str(inst.root), "--out",
+                                 str(case / "vd")])
+    assert r.exit_code == 0, r.output
+    stats = json.loads((case / "vd" / "syn_mc.json").read_text())
+    assert stats["stored_columns_check"]["max_rel_diff"] < 1e-4
+    assert float(stats["provenance"]["range_shifter_wet_cm"]) == float(prov["range_shifter_wet_cm"])
+    rows = pd.read_csv(case / "vd" / "syn_spots.csv", comment="#")
+    assert (rows["range_shifter_wet_cm"] == float(prov["range_shifter_wet_cm"])).all()
+    water = rows[rows["medium"] == "water"]
+    assert (water["sigma_ratio"].between(0.9, 1.1)).all()   # the slab's widening on both sides
 
 
 def _mcsquare_or_skip():
