@@ -50,6 +50,9 @@ class EngineOptions:
     # nuclear halo: sigma_n / R0 (0: none); Bortfeld's nuclear part of the depth dose on a
     # Gaussian wider by sigma_n^2 (results/notes/nuclear-halo-expectation.md)
     nuclear_halo: float = 0.0
+    # the multiple-scattering variance times this (1: Highland's); for attribution only
+    # (results/notes/nuclear-halo.md), no named engine uses another value
+    mcs_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if int(self.sub_beams) != self.sub_beams or not 1 <= self.sub_beams <= 9:
@@ -57,6 +60,8 @@ class EngineOptions:
         if not 0.0 <= self.nuclear_halo <= 1.0:
             raise ConfigError("engine: nuclear_halo (sigma_n over the CSDA range) must be in "
                               f"[0, 1], got {self.nuclear_halo}")
+        if not 0.0 < self.mcs_scale <= 4.0:
+            raise ConfigError(f"engine: mcs_scale must be in (0, 4], got {self.mcs_scale}")
         if not 0.0 < self.sub_beam_fraction < 1.0:
             raise ConfigError("engine: sub_beam_fraction must be in (0, 1), got "
                               f"{self.sub_beam_fraction}")
@@ -65,7 +70,7 @@ class EngineOptions:
     def is_v1(self) -> bool:
         """True when nothing differs from ``pencil-v1``."""
         return not (self.geometric_mcs or self.voxel_mean or self.sub_beams > 1
-                    or self.nuclear_halo > 0)
+                    or self.nuclear_halo > 0 or self.mcs_scale != 1.0)
 
     def provenance(self) -> dict:
         """Keys for a spot file's provenance."""
@@ -73,6 +78,8 @@ class EngineOptions:
                 f"sub_beams={self.sub_beams},sub_beam_fraction={self.sub_beam_fraction:g}")
         if self.nuclear_halo > 0:   # only then: the files made without a halo keep their record
             opts += f",nuclear_halo={self.nuclear_halo:g}"
+        if self.mcs_scale != 1.0:
+            opts += f",mcs_scale={self.mcs_scale:g}"
         return {"dose_engine": self.name, "dose_engine_options": opts}
 
     def with_(self, **changes) -> EngineOptions:

@@ -78,7 +78,8 @@ def _depth_dose(w, b, step, idd, cum, nlen):
 @nb.njit(cache=True, parallel=True)
 def _layer_pass(pu, pw, wepl, tq, dpt, box, order, cell_start, ncu, ncw, u0, w0, cell,
                 sy, sz, offy, offz, wt, sub_s2, vox, use_prof, prof_w, prof_d,
-                radius, step, idd, cum, smcs2, nlen, nmu, rel_cutoff, nidd, ncum, sn2, mode,
+                radius, step, idd, cum, smcs2, nlen, nmu, rel_cutoff, nidd, ncum, sn2, mscale,
+                mode,
                 spot_max, counts, indptr, indices, data):
     """One pass over one energy layer's spots (modes as :func:`ipao.dose.influence._spot_pass`,
     whose search and fill this repeats: v1's kernel is left as it is so that ``pencil-v1``
@@ -129,6 +130,8 @@ def _layer_pass(pu, pw, wepl, tq, dpt, box, order, cell_start, ncu, ncw, u0, w0,
                         sm = _lin(smcs2, step, nlen, wj) + dj
                         if sm < 0.0:
                             sm = 0.0
+                        if mscale != 1.0:
+                            sm *= mscale
                         s2 = sub_s2 + sm + vox
                         ry = dy - offy[j]
                         rz = dz - offz[j]
@@ -274,6 +277,8 @@ def field_dose_influence_v2(rsp: np.ndarray, grid: Grid, gantry_deg: float, isoc
         del ex
         smcs2 = np.ascontiguousarray(t.sigma_mcs_cm**2)
         s2max = sub_s2 + float(smcs2.max()) + dmax + vox
+        if opts.mcs_scale != 1.0:
+            s2max = sub_s2 + opts.mcs_scale * (float(smcs2.max()) + dmax) + vox
         sn2 = (opts.nuclear_halo * float(t.csda_range_cm)) ** 2
         if kfac is not None:
             reach = math.sqrt(s2max) * kfac
@@ -286,7 +291,7 @@ def field_dose_influence_v2(rsp: np.ndarray, grid: Grid, gantry_deg: float, isoc
                 ysel, zsel, offy, offz, gwt, sub_s2, vox, use_prof, prof_w, prof_d,
                 radius, TABLE_STEP_CM, t.idd_gy_cm2, t.idd_cumulative, smcs2,
                 len(t.idd_gy_cm2), float(nmu_all[ie]), float(rel_cutoff),
-                t.nuclear_idd_gy_cm2, t.nuclear_cumulative, float(sn2))
+                t.nuclear_idd_gy_cm2, t.nuclear_cumulative, float(sn2), float(opts.mcs_scale))
         ng = len(sel)
         spot_max = np.zeros(ng)
         counts = np.zeros(ng, dtype=np.int64)
