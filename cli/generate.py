@@ -39,7 +39,8 @@ def generate(
         help="Dose engine: pencil-v2 (default, the published results: geometric Fermi-Eyges "
              "spread by material, voxel-mean dose), pencil-v1 (the engine of results/engine-v1/: "
              "water's spread at each point's WEPL, point dose), pencil-v2-sub (v2 with 3x3 "
-             "sub-beams, for measurement), mcsquare (Monte Carlo beamlets of the spots of a "
+             "sub-beams, for measurement), pencil-v2-halo (v2 with a nuclear halo, for "
+             "measurement), mcsquare (Monte Carlo beamlets of the spots of a "
              "plan of --spots-from); docs/method.md §4.2; a non-default engine writes "
              "<phantom>-<engine>.h5."),
     spots_from: Path = typer.Option(

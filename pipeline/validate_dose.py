@@ -116,7 +116,7 @@ def _engine_call(ipao_engine: str | None):
     return call
 
 
-def validate_dose(path: str | Path, settings: ValidateSettings) -> ValidateReport:
+def validate_dose(path: str | Path, settings: ValidateSettings, observe=None) -> ValidateReport:
     """Run the comparison on spot file ``path`` (module docstring); one-line
     :class:`IpaoError` for an unknown engine, a missing file, a missing plan, a file without
     density, or a missing MCsquare."""
@@ -186,7 +186,7 @@ def validate_dose(path: str | Path, settings: ValidateSettings) -> ValidateRepor
     with McsquareEngine(install, bm, s.threads, cache) as mc:
         spot_rows, examples, spot_check = compare_spots(
             data, grid, angles, iso, sample, cts, rsps, ctv, bm, rel_cutoff, influence, mc, s,
-            bar, run_seed, shifters)
+            bar, run_seed, shifters, observe)
         plan_rows, depth_rows, plan_extra = [], [], {}
         if plan is not None:
             plan_rows, depth_rows, plan_extra = compare_plan(
@@ -239,6 +239,16 @@ def _spot_fields(angles: np.ndarray, chosen) -> list[int]:
     return axial or list(range(len(angles)))
 
 
+def _engine_label(engine) -> str:
+    """How the analytical engine is recorded: its name, or for options given in code (the
+    halo's commissioning) the name with the options."""
+    if engine is None:
+        return "default"
+    if isinstance(engine, str):
+        return engine
+    return f"{engine.name} ({engine.provenance()['dose_engine_options']})"
+
+
 def _write_outputs(data, s: ValidateSettings, spot_rows, plan_rows, depth_rows, examples,
                    plan_extra, runs, install, materials, hu_cal, cts, spot_check,
                    seconds) -> list[Path]:
@@ -251,7 +261,7 @@ def _write_outputs(data, s: ValidateSettings, spot_rows, plan_rows, depth_rows, 
     out = Path(s.out_dir)
     name = data.name
     prov = provenance(stage="validate-dose", spot_file=str(data.name), engine=s.engine,
-                      ipao_engine=s.ipao_engine or "default", seed=int(s.seed))
+                      ipao_engine=_engine_label(s.ipao_engine), seed=int(s.seed))
     if data.provenance.get("range_shifter_wet_cm"):
         prov["range_shifter_wet_cm"] = str(data.provenance["range_shifter_wet_cm"])
         prov["range_shifter_distance_cm"] = float(data.provenance.get(
@@ -280,8 +290,8 @@ def _write_outputs(data, s: ValidateSettings, spot_rows, plan_rows, depth_rows, 
         "mcsquare": {"version": install.version, "binary": install.binary.name,
                      "threads": s.threads, "wheel": "opentps-core==2.0.0",
                      "dose_to_water": "OnlineSPR", "stopping_power_table": "G4_Stop_Pow.dat"},
-        "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(s).items()
-                     if k not in ("progress",)},
+        "settings": {**{k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(s).items()
+                        if k not in ("progress",)}, "ipao_engine": _engine_label(s.ipao_engine)},
         "runs": runs,
         "spot_runs": _run_summary([r for r in runs if r["label"].startswith("spot")]),
         "plan_runs": _run_summary([r for r in runs if r["label"].startswith("plan")]),

@@ -111,3 +111,33 @@ def test_halo_engine_name_and_record():
     assert V2.nuclear_halo == 0.0 and not HALO.is_v1
     with pytest.raises(ConfigError, match="nuclear_halo"):
         V2.with_(nuclear_halo=-0.1)
+
+
+def test_ring_shares_of_a_gaussian_follow_the_closed_form():
+    """ring_shares (the halo's commissioning) on a radially symmetric Gaussian spot on a fine
+    grid: a ring's share is exp(-a^2/2s^2) - exp(-b^2/2s^2) to the grid's discretisation."""
+    from ipao.evaluate.dose_comparison import BeamFrame
+    from ipao.evaluate.halo_commissioning import RING_EDGES_CM, ring_shares, ring_summary
+
+    grid, _ = _box(h=0.1, shape=(121, 40, 121))
+    frame = BeamFrame.of(grid, 180.0, [0.0, 0.0, 0.0], 0.0, 0.0)
+    s = 0.7
+    dose = np.exp(-(frame.u_cm**2 + frame.w_cm**2) / (2 * s * s))
+    shares = ring_shares(dose, frame, peak_slab=20)
+    a, b = RING_EDGES_CM[:-1], RING_EDGES_CM[1:]
+    ref = np.exp(-a**2 / (2 * s * s)) - np.exp(-b**2 / (2 * s * s))
+    assert shares.shape == (3, len(a))
+    assert np.allclose(shares, ref[None, :], atol=0.01)
+    # the same dose against itself: zero residual; a wider one: a core deficit
+    assert ring_summary(np.zeros((2, 3, len(a))))["rms"] == 0.0
+    wide = np.exp(-(frame.u_cm**2 + frame.w_cm**2) / (2 * 0.8 * 0.8))
+    d = 100.0 * (ring_shares(wide, frame, 20) - shares)[None]
+    assert all(c < 0 for c in ring_summary(d)["core"])
+
+
+def test_halo_commissioning_refuses_bad_values(capsys):
+    from ipao.evaluate.halo_commissioning import main
+
+    assert main(["data/missing.h5", "--values", "0.1,-2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--values" in err[0]

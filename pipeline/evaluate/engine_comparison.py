@@ -117,13 +117,15 @@ def field_beam(beam_model, shifters, f: int):
 
 
 def compare_spots(data, grid, angles, iso, sample, cts, rsps, ctv, beam_model, rel_cutoff,
-                  influence, mc, settings, bar, run_seed, shifters=None
+                  influence, mc, settings, bar, run_seed, shifters=None, observe=None
                   ) -> tuple[list[dict], list[dict], dict]:
     """The sampled spots in the phantom and the water box: rows (one per spot and medium),
     example curves (the first spot of each class, and one in water) and the check of ipao's
     engine against the stored reference-phase columns. ``shifters``: each field's range
     shifter ``(wet_cm, distance_cm)`` (:func:`ipao.dose.mcsquare_io.range_shifters_of`), on
-    both engines."""
+    both engines. ``observe(medium, stop, ipao, mc, frame)``, when given, sees every spot's two
+    doses (Gy/MU on the grid) and its :class:`BeamFrame` (the halo's commissioning,
+    :mod:`ipao.evaluate.halo_commissioning`)."""
     centres = grid.centres()
     ref_mat = data.dose_influence[int(data.reference_phase)]
     rows, examples, seen = [], [], set()
@@ -154,6 +156,8 @@ def compare_spots(data, grid, angles, iso, sample, cts, rsps, ctv, beam_model, r
                 bar.update(1)
                 frame = BeamFrame.of(grid, float(angles[f]), iso, float(sp_.y_cm[stop.spot]),
                                      float(sp_.z_cm[stop.spot]))
+                if observe is not None:
+                    observe(medium, stop, ipao, run.dose.astype(np.float64), frame)
                 metrics, curves = spot_metrics(ipao, run.dose.astype(np.float64), frame,
                                                rsps[medium], ctv if medium == "phantom" else None)
                 rows.append({"phantom": data.name, "medium": medium, "spot": stop.spot,
