@@ -117,7 +117,7 @@ def test_ring_shares_of_a_gaussian_follow_the_closed_form():
     """ring_shares (the halo's commissioning) on a radially symmetric Gaussian spot on a fine
     grid: a ring's share is exp(-a^2/2s^2) - exp(-b^2/2s^2) to the grid's discretisation."""
     from ipao.evaluate.dose_comparison import BeamFrame
-    from ipao.evaluate.halo_commissioning import RING_EDGES_CM, ring_shares, ring_summary
+    from ipao.halo_commissioning import RING_EDGES_CM, ring_shares, ring_summary
 
     grid, _ = _box(h=0.1, shape=(121, 40, 121))
     frame = BeamFrame.of(grid, 180.0, [0.0, 0.0, 0.0], 0.0, 0.0)
@@ -136,7 +136,7 @@ def test_ring_shares_of_a_gaussian_follow_the_closed_form():
 
 
 def test_halo_commissioning_refuses_bad_values(capsys):
-    from ipao.evaluate.halo_commissioning import main
+    from ipao.halo_commissioning import main
 
     assert main(["data/missing.h5", "--values", "0.1,-2"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -125,7 +125,7 @@ def compare_spots(data, grid, angles, iso, sample, cts, rsps, ctv, beam_model, r
     shifter ``(wet_cm, distance_cm)`` (:func:`ipao.dose.mcsquare_io.range_shifters_of`), on
     both engines. ``observe(medium, stop, ipao, mc, frame)``, when given, sees every spot's two
     doses (Gy/MU on the grid) and its :class:`BeamFrame` (the halo's commissioning,
-    :mod:`ipao.evaluate.halo_commissioning`)."""
+    :mod:`ipao.halo_commissioning`)."""
     centres = grid.centres()
     ref_mat = data.dose_influence[int(data.reference_phase)]
     rows, examples, seen = [], [], set()

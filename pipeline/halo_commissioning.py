@@ -10,7 +10,7 @@ ipao's against MC's; the rms of the differences over spots, depths and rings (po
 minimised over the values given. The phantom's spots and plans are the validation and play no
 part here.
 
-Run: ``python -m ipao.evaluate.halo_commissioning data/P101.h5 --values 0,0.05,0.1,0.15``;
+Run: ``python -m ipao.halo_commissioning data/P101.h5 --values 0,0.05,0.1,0.15``;
 writes ``<out>/halo_commissioning.csv`` (one row per value: rms, and the median differences in
 the core (r < 0.9 cm), at 1.2-2.1 cm and beyond 2.1 cm, per depth).
 """
@@ -74,8 +74,8 @@ def ring_summary(diff_points: np.ndarray) -> dict:
 def commission(path: str | Path, values, settings) -> list[dict]:
     """One row per halo value ``k`` (``sigma_n / R0``), from the water spots of
     ``validate_dose(path, settings)`` run with ``pencil-v2`` plus that halo."""
-    from ..dose.engine import engine_options
-    from ..validate_dose import validate_dose
+    from .dose.engine import engine_options
+    from .validate_dose import validate_dose
 
     rows = []
     for k in values:
@@ -84,7 +84,7 @@ def commission(path: str | Path, values, settings) -> list[dict]:
         def observe(medium, stop, ipao, mc, frame, seen=seen):
             if medium != "water":
                 return
-            from .dose_comparison import integrated_depth_dose
+            from .evaluate.dose_comparison import integrated_depth_dose
             peak = int(np.argmax(integrated_depth_dose(mc, frame)))
             seen.append(100.0 * (ring_shares(ipao, frame, peak) - ring_shares(mc, frame, peak)))
 
@@ -106,10 +106,10 @@ def _with(settings, **changes):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from ..core.errors import IpaoError
-    from ..validate_dose import ValidateSettings
+    from .core.errors import IpaoError
+    from .validate_dose import ValidateSettings
 
-    ap = argparse.ArgumentParser(prog="python -m ipao.evaluate.halo_commissioning",
+    ap = argparse.ArgumentParser(prog="python -m ipao.halo_commissioning",
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("spot_file")
     ap.add_argument("--values", default="0,0.05,0.08,0.1,0.12,0.15,0.2,0.3,0.45",
@@ -139,8 +139,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     import pandas as pd
 
-    from ..core.atomic import write_frame_atomic
-    from ..core.provenance import provenance
+    from .core.atomic import write_frame_atomic
+    from .core.provenance import provenance
     prov = provenance(stage="halo-commissioning", spot_file=str(a.spot_file))
     header = " ".join(f"{k}={v}" for k, v in prov.items()
                       if k in ("ipao_version", "source_hash", "git_commit"))
