@@ -17,6 +17,11 @@ switchable for attribution (:class:`EngineOptions`); ``pencil-v2-sub`` adds the 
   (offsets carrying ``sub_beam_fraction`` of ``sigma_air^2``), each with the WEPL and the
   lateral-spread correction of its own axis at the point's geometric depth.
 
+``pencil-v2-fine`` (and ``pencil-v2-fine-halo``, with ``pencil-v2-halo``'s halo) replaces the
+3 x 3 sub-beams by ``fine_spacing``: a square grid of narrow sub-pencils (spacing and width
+``c sigma_air``, :mod:`ipao.dose.sub_pencils`), each on its own axis as above; offered for
+measurement (results/notes/sub-pencils.md).
+
 ``pencil-v2`` is the default since the study was re-made on it (issue 35 item 4): against
 MCsquare on P101 it brings the 4DRO plan's CTV D98 at phase 0 from +8.0 % to +2.9 % and D50
 from +2.6 % to +1.8 % (results/notes/study-on-pencil-v2.md, the rule fixed before the run).
@@ -33,7 +38,8 @@ import numpy as np
 from ..core.errors import ConfigError
 
 #: Engine names ``ipao generate --engine`` accepts.
-ENGINES = ("pencil-v1", "pencil-v2", "pencil-v2-sub", "pencil-v2-halo")
+ENGINES = ("pencil-v1", "pencil-v2", "pencil-v2-sub", "pencil-v2-halo", "pencil-v2-fine",
+           "pencil-v2-fine-halo")
 #: The engine of the published results and the default of ``ipao generate`` and ``ipao import``.
 DEFAULT_ENGINE = "pencil-v2"
 
@@ -53,6 +59,9 @@ class EngineOptions:
     # the multiple-scattering variance times this (1: Highland's); for attribution only
     # (results/notes/nuclear-halo.md), no named engine uses another value
     mcs_scale: float = 1.0
+    # fine sub-pencils: spacing (= intrinsic width) in units of sigma_air (0: none);
+    # :mod:`ipao.dose.sub_pencils`, results/notes/sub-pencils-expectation.md
+    fine_spacing: float = 0.0
 
     def __post_init__(self) -> None:
         if int(self.sub_beams) != self.sub_beams or not 1 <= self.sub_beams <= 9:
@@ -62,6 +71,12 @@ class EngineOptions:
                               f"[0, 1], got {self.nuclear_halo}")
         if not 0.0 < self.mcs_scale <= 4.0:
             raise ConfigError(f"engine: mcs_scale must be in (0, 4], got {self.mcs_scale}")
+        if not (self.fine_spacing == 0.0 or 0.1 <= self.fine_spacing <= 0.9):
+            raise ConfigError("engine: fine_spacing (sub-pencil spacing over sigma_air) must be 0 "
+                              f"or in [0.1, 0.9], got {self.fine_spacing}")
+        if self.fine_spacing > 0.0 and self.sub_beams > 1:
+            raise ConfigError("engine: fine_spacing and sub_beams > 1 are two sub-beam "
+                              "quadratures; choose one")
         if not 0.0 < self.sub_beam_fraction < 1.0:
             raise ConfigError("engine: sub_beam_fraction must be in (0, 1), got "
                               f"{self.sub_beam_fraction}")
@@ -70,7 +85,7 @@ class EngineOptions:
     def is_v1(self) -> bool:
         """True when nothing differs from ``pencil-v1``."""
         return not (self.geometric_mcs or self.voxel_mean or self.sub_beams > 1
-                    or self.nuclear_halo > 0 or self.mcs_scale != 1.0)
+                    or self.nuclear_halo > 0 or self.mcs_scale != 1.0 or self.fine_spacing > 0)
 
     def provenance(self) -> dict:
         """Keys for a spot file's provenance."""
@@ -80,6 +95,8 @@ class EngineOptions:
             opts += f",nuclear_halo={self.nuclear_halo:g}"
         if self.mcs_scale != 1.0:
             opts += f",mcs_scale={self.mcs_scale:g}"
+        if self.fine_spacing > 0:
+            opts += f",fine_spacing={self.fine_spacing:g}"
         return {"dose_engine": self.name, "dose_engine_options": opts}
 
     def with_(self, **changes) -> EngineOptions:
@@ -101,6 +118,12 @@ _PRESETS = {
     # in water against MCsquare (results/notes/nuclear-halo.md); offered for measurement
     "pencil-v2-halo": EngineOptions("pencil-v2-halo", geometric_mcs=True, voxel_mean=True,
                                     nuclear_halo=0.10),
+    # v2 with fine sub-pencils (spacing and width 0.5 sigma_air, 113 per spot; the spacing
+    # chosen by convergence of the plan dose, results/notes/sub-pencils.md); for measurement
+    "pencil-v2-fine": EngineOptions("pencil-v2-fine", geometric_mcs=True, voxel_mean=True,
+                                    fine_spacing=0.5),
+    "pencil-v2-fine-halo": EngineOptions("pencil-v2-fine-halo", geometric_mcs=True,
+                                         voxel_mean=True, fine_spacing=0.5, nuclear_halo=0.10),
 }
 
 

@@ -42,6 +42,7 @@ from .engine import EngineOptions, sub_beam_grid
 from .fermi_eyges import _lin, mcs_excess_on_lattice
 from .raytrace import beam_lattice, lattice_wepl
 from .scatter import scatter_from_rsp
+from .sub_pencils import FINE_EPS, fine_grid
 from .tables import TABLE_STEP_CM, pencil_beam_table
 
 _NO_CUTOFF_RADIUS_CM = 1e6
@@ -168,6 +169,146 @@ def _layer_pass(pu, pw, wepl, tq, dpt, box, order, cell_start, ncu, ncw, u0, w0,
             data[a:b] = vals
 
 
+@nb.njit(cache=True, parallel=True)
+def _fine_count(pu, pw, order, cell_start, ncu, ncw, u0, w0, cell, sy, sz, radius, counts):
+    """Candidates (points within ``radius`` of the spot's axis) per spot of a layer."""
+    rad2 = radius * radius
+    for k in nb.prange(sy.shape[0]):
+        iu0 = max(int(math.floor((sy[k] - radius - u0) / cell)), 0)
+        iu1 = min(int(math.floor((sy[k] + radius - u0) / cell)), ncu - 1)
+        iw0 = max(int(math.floor((sz[k] - radius - w0) / cell)), 0)
+        iw1 = min(int(math.floor((sz[k] + radius - w0) / cell)), ncw - 1)
+        cnt = 0
+        for iu in range(iu0, iu1 + 1):
+            for iw in range(iw0, iw1 + 1):
+                c = iu * ncw + iw
+                for m in range(cell_start[c], cell_start[c + 1]):
+                    p = order[m]
+                    dy = pu[p] - sy[k]
+                    dz = pw[p] - sz[k]
+                    if dy * dy + dz * dz <= rad2:
+                        cnt += 1
+        counts[k] = cnt
+
+
+@nb.njit(cache=True, parallel=True)
+def _fine_eval(pu, pw, wepl, tq, dpt, box, order, cell_start, ncu, ncw, u0, w0, cell,
+               sy, sz, offy, offz, wt, sub_s2, vox, prof_w, prof_d, cut2, wmin,
+               radius, step, idd, cum, smcs2, nlen, nmu, norm, nidd, ncum, sn2, sair2, mscale,
+               cand_ptr, cand_idx, cand_val, spot_max):
+    """Fine sub-pencils: every candidate of every spot of a layer evaluated once (into the
+    candidate buffer at ``cand_ptr``), with each spot's maximum. Profiles ``prof_w``,
+    ``prof_d`` (spot, depth index, sub-pencil) are the WEPL and the lateral-spread excess along
+    each sub-pencil's axis; ``cut2`` bounds, between depth nodes ``t`` and ``t + 1``, the squared
+    radius beyond which a sub-pencil is below ``eps`` of its centre (its kept part times
+    ``norm = 1 / (1 - eps)``); ``wmin`` the smallest WEPL of the spot's axes there (a point is
+    beyond every sub-pencil's range when ``wmin - box / 2`` is past the table). With a halo
+    (``sn2 > 0``) the core is the sub-pencils' depth dose less Bortfeld's nuclear part, and the
+    nuclear part is the single beam's (the point's own WEPL and excess, the spot's axis, width
+    ``sigma_air^2 + sigma_MCS^2 + vox + sn2``)."""
+    nsub = wt.shape[0]
+    rad2 = radius * radius
+    nt = prof_w.shape[1]
+    wend = step * (nlen - 1)
+    for k in nb.prange(sy.shape[0]):
+        iu0 = max(int(math.floor((sy[k] - radius - u0) / cell)), 0)
+        iu1 = min(int(math.floor((sy[k] + radius - u0) / cell)), ncu - 1)
+        iw0 = max(int(math.floor((sz[k] - radius - w0) / cell)), 0)
+        iw1 = min(int(math.floor((sz[k] + radius - w0) / cell)), ncw - 1)
+        vmax = 0.0
+        pos = cand_ptr[k]
+        for iu in range(iu0, iu1 + 1):
+            for iw in range(iw0, iw1 + 1):
+                c = iu * ncw + iw
+                for m in range(cell_start[c], cell_start[c + 1]):
+                    p = order[m]
+                    dy = pu[p] - sy[k]
+                    dz = pw[p] - sz[k]
+                    if dy * dy + dz * dz > rad2:
+                        continue
+                    x = tq[p]
+                    mi = int(math.floor(x))
+                    if mi < 0:
+                        mi = 0
+                    if mi > nt - 2:
+                        mi = nt - 2
+                    fr = min(max(x - mi, 0.0), 1.0)
+                    bp = box[p]
+                    v = 0.0
+                    if wmin[k, mi] - 0.5 * bp < wend:
+                        for j in range(nsub):
+                            ry = dy - offy[j]
+                            rz = dz - offz[j]
+                            r2 = ry * ry + rz * rz
+                            if r2 > cut2[k, mi, j]:
+                                continue
+                            wj = prof_w[k, mi, j] + fr * (prof_w[k, mi + 1, j] - prof_w[k, mi, j])
+                            dd = _depth_dose(wj, bp, step, idd, cum, nlen)
+                            if dd <= 0.0:
+                                continue
+                            if sn2 > 0.0:
+                                dd -= _depth_dose(wj, bp, step, nidd, ncum, nlen)
+                            dj = prof_d[k, mi, j] + fr * (prof_d[k, mi + 1, j] - prof_d[k, mi, j])
+                            sm = _lin(smcs2, step, nlen, wj) + dj
+                            if sm < 0.0:
+                                sm = 0.0
+                            if mscale != 1.0:
+                                sm *= mscale
+                            s2 = sub_s2 + sm + vox
+                            v += wt[j] * dd * math.exp(-r2 / (2.0 * s2)) / s2
+                        v *= norm / (2.0 * math.pi)
+                    if sn2 > 0.0:
+                        dn = _depth_dose(wepl[p], bp, step, nidd, ncum, nlen)
+                        if dn > 0.0:
+                            sm = _lin(smcs2, step, nlen, wepl[p]) + dpt[p]
+                            if sm < 0.0:
+                                sm = 0.0
+                            if mscale != 1.0:
+                                sm *= mscale
+                            sh = sair2 + sm + vox + sn2
+                            v += dn * math.exp(-(dy * dy + dz * dz) / (2.0 * sh)) / (
+                                2.0 * math.pi * sh)
+                    v *= nmu
+                    cand_idx[pos] = p
+                    cand_val[pos] = v
+                    pos += 1
+                    if v > vmax:
+                        vmax = v
+        spot_max[k] = vmax
+
+
+@nb.njit(cache=True, parallel=True)
+def _fine_keep(cand_ptr, cand_idx, cand_val, spot_max, rel_cutoff, mode, counts, indptr,
+               indices, data):
+    """Threshold of the candidates at ``rel_cutoff`` of each spot's maximum: ``mode`` 0 counts,
+    1 fills ``indices``/``data`` at ``indptr`` (rows sorted)."""
+    for k in nb.prange(spot_max.shape[0]):
+        thr = rel_cutoff * spot_max[k]
+        if mode == 0:
+            cnt = 0
+            for m in range(cand_ptr[k], cand_ptr[k + 1]):
+                v = cand_val[m]
+                if v > 0.0 and v >= thr:
+                    cnt += 1
+            counts[k] = cnt
+        else:
+            a = indptr[k]
+            b = indptr[k + 1]
+            pos = a
+            for m in range(cand_ptr[k], cand_ptr[k + 1]):
+                v = cand_val[m]
+                if v > 0.0 and v >= thr:
+                    indices[pos] = cand_idx[m]
+                    data[pos] = v
+                    pos += 1
+            if b - a > 1:
+                perm = np.argsort(indices[a:b])
+                rows = indices[a:b][perm].copy()
+                vals = data[a:b][perm].copy()
+                indices[a:b] = rows
+                data[a:b] = vals
+
+
 def _halo_reach_cm(t, s2_floor: float, s2max: float, sn2: float, rel_cutoff: float) -> float:
     """Radius (cm) beyond which the nuclear halo of table ``t`` is below ``rel_cutoff`` of any
     spot's maximum, bounded from above: the halo's largest areal density (its narrowest width,
@@ -182,6 +323,99 @@ def _halo_reach_cm(t, s2_floor: float, s2max: float, sn2: float, rel_cutoff: flo
     if ratio <= 1.0:
         return 0.0
     return math.sqrt((s2max + sn2) * 2.0 * math.log(ratio))
+
+
+_FINE_CHUNK = 48   # spots per batch of the sub-pencil axis profiles (bounds their memory)
+
+
+def _fine_layer(lat, ex, t, nmu, ysel, zsel, iso, u, w, fine, pts_args, qt, box, vox, kfac,
+                rel_cutoff, opts):
+    """One energy layer with fine sub-pencils (:mod:`ipao.dose.sub_pencils`): the axis profiles,
+    the per-sub-pencil cut radii, one evaluation of every candidate, then the threshold.
+    Returns the layer's ``(indptr, indices, data)``."""
+    pu, pw, wepl, tq, order, cell_start, ncu, ncw, u0, w0, cell = pts_args
+    fy, fz, fw, fvar = fine
+    sair = float(t.sigma_air_cm)
+    sair2 = sair * sair
+    offy, offz = sair * fy, sair * fz
+    sub_s2 = fvar * sair2
+    ns, nsub = len(ysel), len(fw)
+    nt = lat.cum.shape[2]
+    nlen = len(t.idd_gy_cm2)
+    step = TABLE_STEP_CM
+    smcs2 = np.ascontiguousarray(t.sigma_mcs_cm**2)
+    wtab = step * np.arange(nlen)
+    mscale = float(opts.mcs_scale)
+    cfac2 = 2.0 * math.log(1.0 / FINE_EPS)
+    prof_w = np.empty((ns, nt, nsub), np.float32)
+    prof_d = np.zeros((ns, nt, nsub), np.float32)
+    cut2 = np.empty((ns, nt, nsub), np.float32)
+    tt = np.arange(nt, dtype=float)
+    for a in range(0, ns, _FINE_CHUNK):
+        sl = slice(a, min(a + _FINE_CHUNK, ns))
+        ca = (iso @ u + ysel[sl, None] + offy[None, :] - lat.anchor[0]) / lat.step_cm - lat.lo[0]
+        cb = (iso @ w + zsel[sl, None] + offz[None, :] - lat.anchor[1]) / lat.step_cm - lat.lo[1]
+        shape = (len(ca), nt, nsub)
+        coords = np.stack([np.broadcast_to(ca[:, None, :], shape).ravel(),
+                           np.broadcast_to(cb[:, None, :], shape).ravel(),
+                           np.broadcast_to(tt[None, :, None], shape).ravel()])
+        pw_ = map_coordinates(lat.cum, coords, order=1, mode="nearest",
+                              prefilter=False).reshape(shape)
+        prof_w[sl] = pw_
+        if ex is not None:
+            prof_d[sl] = map_coordinates(ex, coords, order=1, mode="nearest",
+                                         prefilter=False).reshape(shape)
+        del coords
+        # squared cut radius at each node, then the larger of the two nodes of each interval
+        # (sigma_MCS^2 grows with w, w and the excess are linear in between: a bound)
+        s2n = sub_s2 + mscale * np.maximum(np.interp(prof_w[sl], wtab, smcs2) + prof_d[sl],
+                                           0.0) + vox
+        c2 = cfac2 * s2n * (1.0 + 1e-5)
+        c2[:, :-1] = np.maximum(c2[:, :-1], c2[:, 1:])
+        cut2[sl] = c2
+    pmin = prof_w.min(axis=2)
+    wmin = np.minimum(pmin, np.concatenate([pmin[:, 1:], pmin[:, -1:]], axis=1))
+    dmax = float(max(prof_d.max(), 0.0)) if ex is not None else 0.0
+    sn2 = (opts.nuclear_halo * float(t.csda_range_cm)) ** 2
+    if sn2 > 0.0 and ex is not None:
+        dpt = map_coordinates(ex, qt, order=1, mode="nearest", prefilter=False).astype(np.float32)
+    else:
+        dpt = np.zeros(len(pu), np.float32)
+    dmax = max(dmax, float(max(dpt.max(), 0.0)))
+    if kfac is not None:
+        s2max = sub_s2 + mscale * (float(smcs2.max()) + dmax) + vox
+        radius = (float(np.sqrt(offy**2 + offz**2).max())
+                  + math.sqrt(s2max) * max(kfac, math.sqrt(cfac2)))
+        if sn2 > 0.0:
+            s2full = sair2 + mscale * (float(smcs2.max()) + dmax) + vox
+            radius = max(radius, math.sqrt(s2full) * kfac,
+                         _halo_reach_cm(t, sair2 + vox, s2full, sn2, rel_cutoff))
+        radius += 1e-6
+    else:
+        radius = _NO_CUTOFF_RADIUS_CM
+    counts = np.zeros(ns, np.int64)
+    _fine_count(pu, pw, order, cell_start, ncu, ncw, u0, w0, cell, ysel, zsel, radius, counts)
+    cand_ptr = np.zeros(ns + 1, np.int64)
+    np.cumsum(counts, out=cand_ptr[1:])
+    cand_idx = np.empty(int(cand_ptr[-1]), np.int64)
+    cand_val = np.empty(int(cand_ptr[-1]), np.float64)
+    spot_max = np.zeros(ns)
+    _fine_eval(pu, pw, wepl, tq, dpt, box, order, cell_start, ncu, ncw, u0, w0, cell,
+               ysel, zsel, offy, offz, fw, sub_s2, vox, prof_w, prof_d, cut2, wmin,
+               radius, step, t.idd_gy_cm2, t.idd_cumulative, smcs2, nlen, float(nmu),
+               1.0 / (1.0 - FINE_EPS), t.nuclear_idd_gy_cm2, t.nuclear_cumulative, float(sn2),
+               sair2, mscale, cand_ptr, cand_idx, cand_val, spot_max)
+    del prof_w, prof_d, cut2
+    indptr = np.zeros(ns + 1, np.int64)
+    no_i, no_d = np.empty(0, np.int64), np.empty(0)
+    _fine_keep(cand_ptr, cand_idx, cand_val, spot_max, float(rel_cutoff), 0, counts, indptr,
+               no_i, no_d)
+    np.cumsum(counts, out=indptr[1:])
+    indices = np.empty(int(indptr[-1]), np.int64)
+    data = np.empty(int(indptr[-1]), np.float64)
+    _fine_keep(cand_ptr, cand_idx, cand_val, spot_max, float(rel_cutoff), 1, counts, indptr,
+               indices, data)
+    return indptr, indices, data
 
 
 def field_dose_influence_v2(rsp: np.ndarray, grid: Grid, gantry_deg: float, isocentre_cm,
@@ -244,9 +478,18 @@ def field_dose_influence_v2(rsp: np.ndarray, grid: Grid, gantry_deg: float, isoc
     no_prof = np.zeros((1, 1, 2), dtype=np.float32)
     zero_pt = np.zeros(n_pts, dtype=np.float32)
     pieces, spot_order = [], []
+    fine = fine_grid(opts.fine_spacing) if opts.fine_spacing > 0 else None
     for ie, t in enumerate(tables):
         sel = np.flatnonzero(spot_e == ie)
         ysel, zsel = sy[sel], sz[sel]
+        if fine is not None:
+            ex = mcs_excess_on_lattice(lat, t) if opts.geometric_mcs else None
+            pts_args = (pu, pw, wepl, tq, order, cell_start, ncu, ncw, u0, w0, cell)
+            pieces.append(_fine_layer(lat, ex, t, nmu_all[ie], ysel, zsel, iso, u, w, fine,
+                                      pts_args, qt, box, vox, kfac, rel_cutoff, opts))
+            spot_order.append(sel)
+            del ex
+            continue
         sair2 = float(t.sigma_air_cm) ** 2
         s_off = math.sqrt(frac * sair2)
         sub_s2 = (1.0 - frac) * sair2
