@@ -124,6 +124,7 @@ def _ct_slice(hu_slice, z_mm, k, series, study_uid, frame_uid, layout):
     ds.Modality = "CT"
     ds.PatientName, ds.PatientID = "Synthetic^Lung", "SYN001"
     ds.StudyInstanceUID, ds.SeriesInstanceUID = study_uid, series["uid"]
+    ds.StudyDate, ds.StudyTime, ds.StudyID = "20000101", "120000", "1"   # general study (type 2)
     ds.FrameOfReferenceUID = frame_uid
     ds.SeriesDescription = series["description"]
     ds.SeriesNumber, ds.InstanceNumber = series["number"], k + 1

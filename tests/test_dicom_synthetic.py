@@ -126,15 +126,16 @@ def test_a_phaseless_series_with_a_phase_missing_is_still_refused(tmp_path):
 
 # ---- contours and lungs (no registration) ------------------------------------------------------
 
-def test_degenerate_contours_are_dropped_with_one_line_per_roi(tmp_path):
+def test_degenerate_contours_are_set_aside_with_one_line_per_roi(tmp_path):
     dicom = synth.write_case(tmp_path / "dicom", "flat",
                              degenerate={"Lung Right": 3, "Heart": 2})
     _, patient, notes = _prepare(dicom)
     lines = [n for n in notes if "degenerate" in n]
     assert len(lines) == 2, notes
-    assert any(n.startswith("ROI 'Lung Right': left out 3 degenerate contours") for n in lines)
-    assert any(n.startswith("ROI 'Heart': left out 2 degenerate contours") for n in lines)
-    # the masks are the ones without the slivers
+    assert any(n.startswith("ROI 'Lung Right': 3 degenerate contours") for n in lines)
+    assert any(n.startswith("ROI 'Heart': 2 degenerate contours") for n in lines)
+    assert all("kept only as the voxel centres they pass through" in n for n in lines)
+    # these slivers pass through no voxel centre: the masks are the ones without them
     _, clean, _ = _prepare(synth.write_case(tmp_path / "clean", "flat"))
     for roi in ("right lung", "heart", "CTV"):
         assert np.array_equal(patient.masks[roi], clean.masks[roi])
@@ -195,7 +196,7 @@ def test_tcia_export_imports_first_time(files):
     assert len(notes) == 3, notes
     assert any("phantom-only patient.motion_cm, patient.target_spots" in n for n in notes)
     assert any("'AVG 0-90%'" in n and "'MIP'" in n for n in notes)
-    assert any("ROI 'Lung Left': left out 2 degenerate contours" in n for n in notes)
+    assert any("ROI 'Lung Left': 2 degenerate contours" in n for n in notes)
     reg = next(i for i, ln in enumerate(out) if ln.startswith("registering"))
     assert all(out.index(n) < reg for n in notes)
     assert sum("registration phase 3:" in ln for ln in out) == 1
@@ -324,3 +325,46 @@ def test_import_computes_error_scenarios_with_its_registration(files):
         assert attrs["stage"] == "generate-uncertainty" and len(mats) == 10
         assert mats[0].shape == nominal[0].shape
         assert abs(mats[0] - nominal[0]).max() > 0.02 * nominal[0].max()
+
+
+# ---- a structure set written by rt-utils (masks traced by OpenCV, as clinics' scripts do) -----
+
+def test_rt_utils_structure_set_imports_first_time(files):
+    """The structure set of the TCIA-style case replaced by one rt-utils writes from voxel masks
+    on the phase-0 series (OpenCV's traced contours, holes as separate contours): the lungs
+    drawn without the CTV, as clinics draw them. Imports first time; the tumour's lung is the
+    right one; every ROI's volume is within 12 % of the mask rt-utils was given (6 mm voxels:
+    contours traced through the boundary voxels' centres are filled with those voxels)."""
+    rt_utils = pytest.importorskip("rt_utils")
+    from ipao.core.store import read_spot_data
+
+    dicom = synth.write_case(files / "dicom", "tcia", derived_series=False)
+    (rs_old,) = list(dicom.rglob("*RTSTRUCT*/*.dcm"))
+    rs_old.unlink()
+    phase0 = next(p for p in (dicom / "SYN001").glob("*/*") if p.name.startswith("300."))
+    an = synth.Anatomy()
+    (ax, ay, az), _ = synth._axes()
+    x, y, z = np.meshgrid(ax, ay, az, indexing="ij")
+    xyz = (x, y, z)
+    ctv = synth._inside(xyz, synth.tumour_at(an, 0))
+    bx, by, sx, sy = an.body
+    masks = {"BODY": ((x - bx) / sx) ** 2 + ((y - by) / sy) ** 2 <= 1.0, "CTV_1": ctv,
+             "Heart": synth._inside(xyz, an.heart), "Esophagus": synth._inside(xyz, an.esophagus)}
+    for name, e in an.lungs.items():
+        masks[name] = synth._inside(xyz, e) & ~ctv     # the CTV cut out of its lung
+    rt = rt_utils.RTStructBuilder.create_new(dicom_series_path=str(phase0))
+    for name, m in masks.items():
+        rt.add_roi(mask=np.transpose(m, (1, 0, 2)), name=name)   # rt-utils: [row (y), col (x), slice]
+    rt.save(str(dicom / "SYN001" / "rtstruct-rt-utils.dcm"))
+
+    r = _import(files, dicom)
+    assert r.exit_code == 0, r.output
+    data = read_spot_data(files / "out" / "syn.h5", matrices=False, extras=True)
+    assert data.provenance["tumour_lung"] == "right lung"
+    v_cm3 = float(data.voxel_size_cm) ** 3
+    given = {"CTV": "CTV_1", "heart": "Heart", "esophagus": "Esophagus",
+             "right lung": "Lung Right", "left lung": "Lung Left"}
+    for ours, theirs in given.items():
+        got = float(data.roi_masks[ours].sum()) * v_cm3
+        want = float(masks[theirs].sum()) * (synth.VOXEL_MM / 10.0) ** 3
+        assert got == pytest.approx(want, rel=0.05), (ours, got, want)

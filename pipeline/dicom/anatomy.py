@@ -97,12 +97,14 @@ def rasterize_roi(roi: RoiContours, grid: Grid, slice_z_cm: np.ndarray, where: s
     check_roi(roi, where)
     step = float(np.median(np.diff(slice_z_cm)))
     by_slice: dict[int, list[np.ndarray]] = {}
-    for z_mm, xy in roi.contours:
-        k = int(np.argmin(np.abs(slice_z_cm - z_mm / 10.0)))
-        if abs(slice_z_cm[k] - z_mm / 10.0) > 0.25 * step:
-            raise IpaoError(f"{where}: ROI '{roi.name}': contour at z = {z_mm:g} mm lies on no CT "
-                            "slice")
-        by_slice.setdefault(k, []).append(xy)
+    lines: dict[int, list[np.ndarray]] = {}
+    for group, items in ((by_slice, roi.contours), (lines, roi.lines)):
+        for z_mm, xy in items:
+            k = int(np.argmin(np.abs(slice_z_cm - z_mm / 10.0)))
+            if abs(slice_z_cm[k] - z_mm / 10.0) > 0.25 * step:
+                raise IpaoError(f"{where}: ROI '{roi.name}': contour at z = {z_mm:g} mm lies on "
+                                "no CT slice")
+            group.setdefault(k, []).append(xy)
     nx, ny, nz = grid.shape
     o = np.asarray(grid.origin_cm)
     h = grid.voxel_size_cm
@@ -110,10 +112,12 @@ def rasterize_roi(roi: RoiContours, grid: Grid, slice_z_cm: np.ndarray, where: s
     gz = grid.axis_cm(2)
     for kk in range(nz):
         k = int(np.argmin(np.abs(slice_z_cm - gz[kk])))
-        if abs(slice_z_cm[k] - gz[kk]) > 0.5 * step + 1e-6 or k not in by_slice:
+        if abs(slice_z_cm[k] - gz[kk]) > 0.5 * step + 1e-6 or (k not in by_slice
+                                                                and k not in lines):
             continue
-        polys = [(xy - o[:2]) / h for xy in by_slice[k]]
-        mask[:, :, kk] = fill_contours(polys, (nx, ny))
+        polys = [(xy - o[:2]) / h for xy in by_slice.get(k, [])]
+        mask[:, :, kk] = fill_contours(polys, (nx, ny),
+                                       lines=[(xy - o[:2]) / h for xy in lines.get(k, [])])
     if not mask.any():
         raise IpaoError(f"{where}: ROI '{roi.name}' covers no voxel of the grid")
     return mask
@@ -246,10 +250,12 @@ def prepare_imported_patient(name: str, ct: FourDct, calibration: HuCalibration,
     for roi, c in list(rois.items()):
         rois[roi], dropped = drop_degenerate_contours(c)
         if dropped:
-            # slivers of 1-2 points (or collinear) enclose no voxel: nothing is lost
-            say(f"ROI '{c.name}': left out {dropped} degenerate contour"
+            # slivers of 1-2 points (or collinear) enclose no area; they count only where they
+            # pass through a voxel centre (a tracer's one- or two-voxel slice)
+            say(f"ROI '{c.name}': {dropped} degenerate contour"
                 f"{'s' if dropped > 1 else ''} (fewer than 3 points or no area) of "
-                f"{len(c.contours)}")
+                f"{len(c.contours)}: no area, kept only as the voxel centres "
+                f"{'they pass' if dropped > 1 else 'it passes'} through")
     slice_z = ct.origin_cm[2] + ct.spacing_cm[2] * np.arange(ct.shape[2])
     masks = {roi: rasterize_roi(c, grid, slice_z, where) for roi, c in rois.items()}
     body = masks.get("body")

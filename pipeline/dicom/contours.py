@@ -75,11 +75,26 @@ def _drop_collinear(p: np.ndarray) -> np.ndarray:
     return p[np.abs(cross) > 1e-12]
 
 
-def fill_contours(contours: list[np.ndarray], shape: tuple[int, int]) -> np.ndarray:
+#: A pixel centre closer than this to a contour's edge (pixels) lies on the contour.
+ON_CONTOUR_TOL_PX = 1e-3
+
+
+def fill_contours(contours: list[np.ndarray], shape: tuple[int, int], lines=()) -> np.ndarray:
     """Boolean mask of ``shape`` whose pixel centres lie inside the contours by the even-odd
-    rule (a pixel inside two contours, e.g. a hole drawn as its own contour, is outside).
-    Contours are ``(n, 2)`` vertex arrays in pixel-index coordinates, n >= 3."""
+    rule (a pixel inside two contours, e.g. a hole drawn as its own contour, is outside), or on
+    any of them. Contours are ``(n, 2)`` vertex arrays in pixel-index coordinates, n >= 3.
+
+    A centre *on* a contour belongs to the structure, whether the contour is an outline or a
+    hole's: tools that trace masks through the boundary pixels' centres (rt-utils with
+    OpenCV, for outlines and holes alike) would otherwise lose every boundary pixel, which on
+    a 6 mm grid took 44 % of a 2.2 cm CTV (tests/test_dicom_synthetic.py). Contours along
+    pixel edges (ipao's own, :func:`mask_contours`) pass through no centre, so their fill is
+    unchanged. ``lines``: contours without area (1-2 points, or collinear), which count only
+    as the centres they pass through."""
     out = np.zeros(shape, bool)
+    edge = np.zeros(shape, bool)
+    for c in lines:
+        _mark_centres_on(np.asarray(c, float).reshape(-1, 2), edge)
     for c in contours:
         c = np.asarray(c, float)
         lo = np.maximum(np.floor(c.min(axis=0)).astype(int), 0)
@@ -90,7 +105,35 @@ def fill_contours(contours: list[np.ndarray], shape: tuple[int, int]) -> np.ndar
         pts = np.stack([gi.ravel(), gj.ravel()], axis=1).astype(float)
         inside = _MplPath(c, closed=False).contains_points(pts).reshape(gi.shape)
         out[lo[0]:hi[0], lo[1]:hi[1]] ^= inside
-    return out
+        _mark_centres_on(c, edge)
+    return out | edge
+
+
+def _mark_centres_on(c: np.ndarray, edge: np.ndarray) -> None:
+    """Set ``edge`` at the pixel centres (integer coordinates) within
+    :data:`ON_CONTOUR_TOL_PX` of the closed polygon ``c``'s edges: the lattice points near each
+    edge, from samples every half pixel along it, tested by their distance to it."""
+    if len(c) == 1:   # a single point: the centre it sits on, if any
+        cand = np.rint(c).astype(np.int64)
+        hit = cand[(np.hypot(*(cand - c).T) <= ON_CONTOUR_TOL_PX)
+                   & np.all((cand >= 0) & (cand < np.asarray(edge.shape)), axis=1)]
+        edge[hit[:, 0], hit[:, 1]] = True
+        return
+    a = c
+    b = np.roll(c, -1, axis=0)
+    d = b - a
+    length = np.hypot(d[:, 0], d[:, 1])
+    for k in np.flatnonzero(length > 0):
+        n = int(np.ceil(2.0 * length[k])) + 1
+        t = np.linspace(0.0, 1.0, n)
+        cand = np.unique(np.rint(a[k] + t[:, None] * d[k]).astype(np.int64), axis=0)
+        rel = cand - a[k]
+        u = np.clip(rel @ d[k] / length[k] ** 2, 0.0, 1.0)
+        dist = np.hypot(*(rel - u[:, None] * d[k]).T)
+        hit = cand[(dist <= ON_CONTOUR_TOL_PX)
+                   & (cand[:, 0] >= 0) & (cand[:, 0] < edge.shape[0])
+                   & (cand[:, 1] >= 0) & (cand[:, 1] < edge.shape[1])]
+        edge[hit[:, 0], hit[:, 1]] = True
 
 
 def polygon_area(c: np.ndarray) -> float:

@@ -23,8 +23,10 @@ file, anything it cannot read unambiguously:
 * (for the ROIs the import uses, :func:`check_roi`) a contour that is open (``OPEN_PLANAR``,
   ``OPEN_NONPLANAR``), crosses itself, is not planar or not on a CT slice, or an ROI without
   contours. Degenerate contours (fewer than 3 points, or no area: the 1-2 point slivers that
-  mask-to-contour tools write as ``CLOSED_PLANAR``) enclose no voxel, so dropping them loses
-  nothing: :func:`drop_degenerate_contours` removes them and the import says how many per ROI.
+  mask-to-contour tools write as ``CLOSED_PLANAR``) enclose no area, but a tracer that runs
+  through the boundary pixels' centres (rt-utils) writes a one- or two-voxel slice that way:
+  :func:`drop_degenerate_contours` sets them aside as lines, which count only as the voxel
+  centres they pass through, and the import says how many per ROI.
 
 Axes: ipao's (cm; x right -> left, y posterior -> anterior, z inferior -> superior) are DICOM's
 patient coordinates (mm; +x left, +y posterior, +z superior) divided by 10 with y negated.
@@ -86,6 +88,9 @@ class RoiContours:
     kinds: list[str] = field(default_factory=list)
     n_points: list[int] = field(default_factory=list)
     nonplanar: list[bool] = field(default_factory=list)
+    # degenerate closed contours (fewer than 3 points, or no area), set aside by
+    # drop_degenerate_contours: they count only as the voxel centres they pass through
+    lines: list[tuple[float, np.ndarray]] = field(default_factory=list)
 
 
 @dataclass
@@ -387,11 +392,14 @@ def _read_structure_set(path: Path, ds) -> StructureSet:
 
 
 def drop_degenerate_contours(roi: RoiContours) -> tuple[RoiContours, int]:
-    """``roi`` without its degenerate contours, and how many were dropped.
+    """``roi`` with its degenerate contours set aside as ``lines``, and how many there were.
 
-    Degenerate: closed planar with fewer than 3 points, or all on one line (no area). Such a contour covers no voxel centre by the
-    even-odd rule, so the mask is the same with or without it. Open, non-planar or untyped
-    contours are kept for :func:`check_roi` to refuse: they may enclose area."""
+    Degenerate: closed planar with fewer than 3 points, or all on one line (no area). Such a
+    contour encloses no voxel centre by the even-odd rule; it counts only where it passes
+    through a voxel centre (:func:`ipao.dicom.contours.fill_contours`), which is how a tracer
+    through pixel centres writes a one- or two-voxel slice (on another grid it covers nothing).
+    Open, non-planar or untyped contours are kept for :func:`check_roi` to refuse: they may
+    enclose area."""
     keep = []
     for k, ((_z, xy), kind, n) in enumerate(zip(roi.contours, roi.kinds, roi.n_points, strict=True)):
         closed = kind == "CLOSED_PLANAR"
@@ -401,10 +409,13 @@ def drop_degenerate_contours(roi: RoiContours) -> tuple[RoiContours, int]:
     dropped = len(roi.contours) - len(keep)
     if not dropped:
         return roi, 0
+    kept = set(keep)
     out = RoiContours(name=roi.name, number=roi.number,
                       contours=[roi.contours[k] for k in keep], kinds=[roi.kinds[k] for k in keep],
                       n_points=[roi.n_points[k] for k in keep],
-                      nonplanar=[roi.nonplanar[k] for k in keep])
+                      nonplanar=[roi.nonplanar[k] for k in keep],
+                      lines=roi.lines + [roi.contours[k] for k in range(len(roi.contours))
+                                         if k not in kept])
     return out, dropped
 
 
