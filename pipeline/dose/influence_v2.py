@@ -29,6 +29,7 @@ layer's spots).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numba as nb
@@ -42,7 +43,7 @@ from .engine import EngineOptions, sub_beam_grid
 from .fermi_eyges import _lin, mcs_excess_on_lattice
 from .raytrace import beam_lattice, lattice_wepl
 from .scatter import scatter_from_rsp
-from .sub_pencils import FINE_EPS, fine_grid
+from .sub_pencils import FINE_EPS, FINE_GRID_RADIUS, fine_grid
 from .tables import TABLE_STEP_CM, pencil_beam_table
 
 _NO_CUTOFF_RADIUS_CM = 1e6
@@ -418,6 +419,22 @@ def _fine_layer(lat, ex, t, nmu, ysel, zsel, iso, u, w, fine, pts_args, qt, box,
     return indptr, indices, data
 
 
+def _lattice_for_fine(rsp, grid, gantry_deg, isocentre_cm, sy, sz, energies, pts, beam_model,
+                      keep):
+    """The ray lattice of the points, widened laterally to every sub-pencil axis: the lattice
+    spans the points only, and an axis outside it would take the edge column's WEPL (its
+    profiles are sampled with ``mode="nearest"``). Two points at the isocentre depth, at the
+    corners of the spots' extent plus the widest offset, widen it; they are dropped again."""
+    iso = np.asarray(isocentre_cm, dtype=float).reshape(3)
+    u, w = beam_lateral_axes(gantry_deg)
+    sair = max(float(pencil_beam_table(e, beam_model).sigma_air_cm) for e in np.unique(energies))
+    reach = FINE_GRID_RADIUS * sair + 2.0 * float(grid.voxel_size_cm)
+    corners = np.stack([iso + u * (float(np.min(sy)) - reach) + w * (float(np.min(sz)) - reach),
+                        iso + u * (float(np.max(sy)) + reach) + w * (float(np.max(sz)) + reach)])
+    lat = beam_lattice(rsp, grid, gantry_deg, np.concatenate([pts, corners]), keep=keep)
+    return dataclasses.replace(lat, q=np.ascontiguousarray(lat.q[: len(pts)]))
+
+
 def field_dose_influence_v2(rsp: np.ndarray, grid: Grid, gantry_deg: float, isocentre_cm,
                             sy: np.ndarray, sz: np.ndarray, energies: np.ndarray,
                             pts: np.ndarray, beam_model: BeamModel, rel_cutoff: float,
@@ -433,7 +450,11 @@ def field_dose_influence_v2(rsp: np.ndarray, grid: Grid, gantry_deg: float, isoc
     keep = (None, scatter_from_rsp(np.asarray(rsp, np.float32))) if opts.geometric_mcs else (None,)
     if rsp_scale != 1.0:
         rsp = np.asarray(rsp) * np.asarray(rsp_scale, dtype=np.asarray(rsp).dtype)
-    lat = beam_lattice(rsp, grid, gantry_deg, pts, keep=keep)
+    if opts.fine_spacing > 0 and n_spots > 0:
+        lat = _lattice_for_fine(rsp, grid, gantry_deg, isocentre_cm, sy, sz, energies, pts,
+                                beam_model, keep)
+    else:
+        lat = beam_lattice(rsp, grid, gantry_deg, pts, keep=keep)
     wepl = lattice_wepl(lat)
     if n_spots == 0:
         return (empty, wepl) if return_wepl else empty
