@@ -8,6 +8,7 @@ import os
 import sys
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 
 import typer
 
@@ -63,3 +64,26 @@ def user_errors(fn: Callable) -> Callable:
             sys.exit(130)
 
     return wrapper
+
+
+# ---- Monte Carlo options shared by `ipao generate --engine mcsquare` and `ipao import
+# --engine mcsquare` (one definition: the two commands run the same MC units)
+MC_PRIMARIES = typer.Option(
+    5000, "--primaries-per-spot", help="--engine mcsquare: MCsquare primaries per spot.")
+MC_BATCH_SPOTS = typer.Option(
+    128, "--batch-spots", help="--engine mcsquare: spots per MCsquare run (one work unit per "
+                               "phase, field and batch; each cached, so a killed run resumes).")
+MC_THREADS = typer.Option(
+    None, "--threads", help="--engine mcsquare: MCsquare threads per run (default: the local "
+                            "cores).")
+MC_SCHEDULER = typer.Option(
+    None, "--scheduler", help="--engine mcsquare: run the units on this Dask scheduler "
+                              "(tcp://host:port; a shared file system for --mc-cache).")
+MC_SEED = typer.Option(1, "--seed", help="--engine mcsquare: the seed every unit's RNG_Seed "
+                                         "derives from.")
+MC_CACHE = typer.Option(
+    Path("data/mc-cache"), "--mc-cache", help="--engine mcsquare: where finished units are kept "
+                                        "(resume).")
+MC_DIR = typer.Option(
+    None, "--mcsquare", help="--engine mcsquare: the MCsquare directory (default "
+                             "$IPAO_MCSQUARE, else ./.mcsquare; `make mc-env`).")

@@ -6,7 +6,16 @@ from pathlib import Path
 
 import typer
 
-from ipao.cli.common import user_errors
+from ipao.cli.common import (
+    MC_BATCH_SPOTS,
+    MC_CACHE,
+    MC_DIR,
+    MC_PRIMARIES,
+    MC_SCHEDULER,
+    MC_SEED,
+    MC_THREADS,
+    user_errors,
+)
 from ipao.core.config import load_phantom_config
 from ipao.core.errors import IpaoError
 
@@ -49,25 +58,13 @@ def generate(
              "spots MC computes; writes <its stem>-mcsquare.h5 with its voxel rows."),
     plan: str = typer.Option("4dro", "--plan", help="--engine mcsquare: the plan of --spots-from "
                              "whose spot set is computed."),
-    primaries: float = typer.Option(
-        5000, "--primaries-per-spot", help="--engine mcsquare: MCsquare primaries per spot."),
-    batch_spots: int = typer.Option(
-        128, "--batch-spots", help="--engine mcsquare: spots per MCsquare run (one work unit "
-                                   "per phase, field and batch; each cached, so a killed run resumes)."),
-    threads: int = typer.Option(
-        None, "--threads", help="--engine mcsquare: MCsquare threads per run (default: the "
-                                "local cores)."),
-    scheduler: str = typer.Option(
-        None, "--scheduler", help="--engine mcsquare: run the units on this Dask scheduler "
-                                  "(tcp://host:port; a shared file system for --mc-cache)."),
-    seed: int = typer.Option(1, "--seed", help="--engine mcsquare: the seed every unit's "
-                                               "RNG_Seed derives from."),
-    mc_cache: Path = typer.Option(
-        Path("data/mc-cache"), "--mc-cache", help="--engine mcsquare: where finished units are "
-                                                  "kept (resume)."),
-    mcsquare: Path = typer.Option(
-        None, "--mcsquare", help="--engine mcsquare: the MCsquare directory (default "
-                                 "$IPAO_MCSQUARE, else ./.mcsquare; `make mc-env`)."),
+    primaries: float = MC_PRIMARIES,
+    batch_spots: int = MC_BATCH_SPOTS,
+    threads: int = MC_THREADS,
+    scheduler: str = MC_SCHEDULER,
+    seed: int = MC_SEED,
+    mc_cache: Path = MC_CACHE,
+    mcsquare: Path = MC_DIR,
     extend: Path = typer.Option(
         None, "--extend",
         help="Add the --extra-amplitudes phases, or the --uncertainty scenarios, to this "
