@@ -118,8 +118,9 @@ _PRESETS = {
     # in water against MCsquare (results/notes/nuclear-halo.md); offered for measurement
     "pencil-v2-halo": EngineOptions("pencil-v2-halo", geometric_mcs=True, voxel_mean=True,
                                     nuclear_halo=0.10),
-    # v2 with fine sub-pencils (spacing and width 0.5 sigma_air, 113 per spot; the spacing
-    # chosen by convergence of the plan dose, results/notes/sub-pencils.md); for measurement
+    # v2 with fine sub-pencils (spacing and width 0.5 sigma_air, 113 per spot); for measurement:
+    # 0.5 is not converged (the plan's CTV D50 -1 % at 0.35) and the plan's CTV dose rises
+    # against MC (D98 +11 %, D50 +4.9 %; results/notes/sub-pencils.md)
     "pencil-v2-fine": EngineOptions("pencil-v2-fine", geometric_mcs=True, voxel_mean=True,
                                     fine_spacing=0.5),
     "pencil-v2-fine-halo": EngineOptions("pencil-v2-fine-halo", geometric_mcs=True,
