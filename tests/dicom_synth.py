@@ -32,6 +32,27 @@ from pydicom.uid import ExplicitVRLittleEndian, ImplicitVRLittleEndian, generate
 CT_STORAGE = "1.2.840.10008.5.1.4.1.1.2"
 RTSTRUCT_STORAGE = "1.2.840.10008.5.1.4.1.1.481.3"
 
+#: an import configuration that registers this grid in well under a second per phase
+FAST = """
+[registration]
+inverse_consistency = false
+shrink_factors = [2, 1]
+iterations = [30, 20]
+"""
+
+#: a patient TOML for the synthetic case (one lateral field)
+PATIENT = """
+name = "syn"
+[patient]
+mean_period_s = 3.7
+sd_period_s = 0.4
+[plan]
+gantry_deg = [270.0]
+spot_spacing_cm = 0.6
+layer_spacing_cm = 0.6
+target_margin_cm = 0.3
+"""
+
 #: 24 x 24 x 16 voxels of 6 mm: 14.4 x 14.4 x 9.6 cm
 SHAPE = (24, 24, 16)
 VOXEL_MM = 6.0

@@ -18,24 +18,7 @@ from typer.testing import CliRunner  # noqa: E402
 from ipao.cli.main import app  # noqa: E402
 from ipao.dose import mcsquare as mcs  # noqa: E402
 
-FAST = """
-[registration]
-inverse_consistency = false
-shrink_factors = [2, 1]
-iterations = [30, 20]
-"""
-
-PATIENT = """
-name = "syn"
-[patient]
-mean_period_s = 3.7
-sd_period_s = 0.4
-[plan]
-gantry_deg = [270.0]
-spot_spacing_cm = 0.6
-layer_spacing_cm = 0.6
-target_margin_cm = 0.3
-"""
+FAST, PATIENT = synth.FAST, synth.PATIENT
 
 
 @pytest.fixture
