@@ -450,7 +450,7 @@ def test_make_beyond_refuses_missing_data(tmp_path, capsys):
     assert "no spot data for P101" in capsys.readouterr().err
 
 
-def test_extend_an_existing_file_keeps_its_plans(tiny_planned, tmp_path):
+def test_extend_an_existing_file_keeps_its_plans(tiny_planned, tmp_path, monkeypatch):
     import shutil
 
     from ipao.core.store import plans_dir, read_extra_dose
@@ -478,9 +478,21 @@ def test_extend_an_existing_file_keeps_its_plans(tiny_planned, tmp_path):
     assert np.shares_memory(full.data, ctx.stack.data)
     for j in range(2):
         assert (abs(full.phase_matrix(10 + j) - mats[j]) > 0).nnz == 0
-    # the irregular model now delivers spots in the extra phases; its manifest says so
+    # the irregular model now delivers spots in the extra phases; its manifest says so, and
+    # IPAO plans on the same 12-phase stack (9c7bcc2: it had been handed the 10-phase one,
+    # whose unchecked kernels its predicted phases 10+ would have read past)
+    import ipao.optimize.ipao as ipao_mod
+
+    seen, real = [], ipao_mod.run_ipao
+
+    def spy(stack, *args, **kwargs):
+        seen.append(stack.n_phases)
+        return real(stack, *args, **kwargs)
+
+    monkeypatch.setattr(ipao_mod, "run_ipao", spy)
     evaluate_file(path, tmp_path / "out", n_scenarios=5, progress=False, motion="irregular",
                   methods=("4dro", "ipao"))
+    assert seen and set(seen) == {12}
     header = (tmp_path / "out" / "scenarios_study-irregular.csv").read_text().splitlines()[0]
     assert '"extra_amplitudes": [1.15, 1.3]' in header
 
