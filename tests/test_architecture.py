@@ -22,7 +22,7 @@ LAYERS = ["core", "model", "dose", "optimize", "evaluate", "report", "dicom", "d
 #: The drivers, by their name below ``ipao.``: modules that run stages (a dotted name is a
 #: driver inside a subpackage: the DICOM round trip and bench live with the DICOM code).
 DRIVERS = {"bench", "reproduce", "beyond", "dicom.roundtrip", "dicom.bench", "validate_dose",
-           "halo_commissioning", "dicom.registration_compare"}
+           "halo_commissioning", "dicom.registration_compare", "commission_depth_dose"}
 #: Where each import package lives in the checkout (``ipao.cli`` is shipped from cli/).
 ROOTS = {"ipao": REPO / "pipeline", "ipao.cli": REPO / "cli"}
 MAX_LINES = 600

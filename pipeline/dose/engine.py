@@ -39,7 +39,7 @@ from ..core.errors import ConfigError
 
 #: Engine names ``ipao generate --engine`` accepts.
 ENGINES = ("pencil-v1", "pencil-v2", "pencil-v2-sub", "pencil-v2-halo", "pencil-v2-fine",
-           "pencil-v2-fine-halo")
+           "pencil-v2-fine-halo", "pencil-v2-mcidd")
 #: The engine of the published results and the default of ``ipao generate`` and ``ipao import``.
 DEFAULT_ENGINE = "pencil-v2"
 
@@ -62,6 +62,9 @@ class EngineOptions:
     # fine sub-pencils: spacing (= intrinsic width) in units of sigma_air (0: none);
     # :mod:`ipao.dose.sub_pencils`, results/notes/sub-pencils-expectation.md
     fine_spacing: float = 0.0
+    # where the laterally integrated depth dose comes from: Bortfeld's closed form, or a table
+    # commissioned in water against MCsquare (:mod:`ipao.dose.commissioned_idd`)
+    depth_dose: str = "bortfeld"
 
     def __post_init__(self) -> None:
         if int(self.sub_beams) != self.sub_beams or not 1 <= self.sub_beams <= 9:
@@ -77,6 +80,12 @@ class EngineOptions:
         if self.fine_spacing > 0.0 and self.sub_beams > 1:
             raise ConfigError("engine: fine_spacing and sub_beams > 1 are two sub-beam "
                               "quadratures; choose one")
+        if self.depth_dose not in ("bortfeld", "mcsquare"):
+            raise ConfigError(f"engine: depth_dose must be bortfeld or mcsquare, got "
+                              f"{self.depth_dose!r}")
+        if self.depth_dose != "bortfeld" and self.nuclear_halo > 0:
+            raise ConfigError("engine: the nuclear halo splits Bortfeld's depth dose; a "
+                              "commissioned depth dose has no nuclear part to spread")
         if not 0.0 < self.sub_beam_fraction < 1.0:
             raise ConfigError("engine: sub_beam_fraction must be in (0, 1), got "
                               f"{self.sub_beam_fraction}")
@@ -85,7 +94,8 @@ class EngineOptions:
     def is_v1(self) -> bool:
         """True when nothing differs from ``pencil-v1``."""
         return not (self.geometric_mcs or self.voxel_mean or self.sub_beams > 1
-                    or self.nuclear_halo > 0 or self.mcs_scale != 1.0 or self.fine_spacing > 0)
+                    or self.nuclear_halo > 0 or self.mcs_scale != 1.0 or self.fine_spacing > 0
+                    or self.depth_dose != "bortfeld")
 
     def provenance(self) -> dict:
         """Keys for a spot file's provenance."""
@@ -97,6 +107,8 @@ class EngineOptions:
             opts += f",mcs_scale={self.mcs_scale:g}"
         if self.fine_spacing > 0:
             opts += f",fine_spacing={self.fine_spacing:g}"
+        if self.depth_dose != "bortfeld":
+            opts += f",depth_dose={self.depth_dose}"
         return {"dose_engine": self.name, "dose_engine_options": opts}
 
     def with_(self, **changes) -> EngineOptions:
@@ -125,6 +137,10 @@ _PRESETS = {
                                     fine_spacing=0.5),
     "pencil-v2-fine-halo": EngineOptions("pencil-v2-fine-halo", geometric_mcs=True,
                                          voxel_mean=True, fine_spacing=0.5, nuclear_halo=0.10),
+    # v2 with the depth dose commissioned in water against MCsquare (data/depth_dose_mcsquare.csv,
+    # python -m ipao.commission_depth_dose); offered for measurement
+    "pencil-v2-mcidd": EngineOptions("pencil-v2-mcidd", geometric_mcs=True, voxel_mean=True,
+                                     depth_dose="mcsquare"),
 }
 
 
