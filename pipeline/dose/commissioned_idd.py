@@ -83,6 +83,17 @@ def commissioned_table(table: PencilBeamTable, dd: CommissionedDepthDose) -> Pen
     return dataclasses.replace(table, idd_gy_cm2=idd, idd_cumulative=cum)
 
 
+def commissioned_tables(tables: list[PencilBeamTable], beam_model, engine_name: str
+                        ) -> list[PencilBeamTable]:
+    """``tables`` with the shipped commissioned depth dose (:func:`commissioned_table`); a
+    one-line :class:`ConfigError` when the table was made for another machine."""
+    dd = load_commissioned_depth_dose()
+    if dd.machine and dd.machine != beam_model.name:
+        raise ConfigError(f"engine {engine_name}: the depth-dose table ({dd.source}) was "
+                          f"commissioned for machine '{dd.machine}', not '{beam_model.name}'")
+    return [commissioned_table(t, dd) for t in tables]
+
+
 @lru_cache(maxsize=4)
 def load_commissioned_depth_dose(path: str | Path = DEFAULT_TABLE) -> CommissionedDepthDose:
     """Read a depth-dose table (CSV: ``energy_mev, depth_lo_cm, depth_hi_cm, idd_gy_cm2``, one

@@ -37,7 +37,6 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.ndimage import map_coordinates
 
-from ..core.errors import ConfigError
 from ..model.geometry import Grid, beam_lateral_axes
 from .beam_model import BeamModel
 from .engine import EngineOptions, sub_beam_grid
@@ -479,12 +478,8 @@ def field_dose_influence_v2(rsp: np.ndarray, grid: Grid, gantry_deg: float, isoc
     uniq, spot_e = np.unique(energies, return_inverse=True)
     tables = [pencil_beam_table(e, beam_model) for e in uniq]
     if opts.depth_dose == "mcsquare":
-        from .commissioned_idd import commissioned_table, load_commissioned_depth_dose
-        dd = load_commissioned_depth_dose()
-        if dd.machine and dd.machine != beam_model.name:
-            raise ConfigError(f"engine {opts.name}: the depth-dose table ({dd.source}) was "
-                              f"commissioned for machine '{dd.machine}', not '{beam_model.name}'")
-        tables = [commissioned_table(t, dd) for t in tables]
+        from .commissioned_idd import commissioned_tables
+        tables = commissioned_tables(tables, beam_model, opts.name)
     nmu_all = np.asarray(beam_model.protons_per_mu_at(uniq), dtype=np.float64).reshape(-1)
     gy, gz, gwt = sub_beam_grid(opts.sub_beams)
     frac = opts.sub_beam_fraction if opts.sub_beams > 1 else 0.0
