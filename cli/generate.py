@@ -49,7 +49,8 @@ def generate(
              "spread by material, voxel-mean dose), pencil-v1 (the engine of results/engine-v1/: "
              "water's spread at each point's WEPL, point dose); for measurement against MC: "
              "pencil-v2-sub (3x3 sub-beams), pencil-v2-halo (a nuclear halo), pencil-v2-fine "
-             "and pencil-v2-fine-halo (narrow sub-pencils); mcsquare (Monte Carlo beamlets of the spots of a "
+             "and pencil-v2-fine-halo (narrow sub-pencils), pencil-v2-mcidd (MCsquare's depth dose "
+             "in water); mcsquare (Monte Carlo beamlets of the spots of a "
              "plan of --spots-from); docs/method.md §4.2; a non-default engine writes "
              "<phantom>-<engine>.h5."),
     spots_from: Path = typer.Option(

@@ -29,8 +29,9 @@ from ..core.errors import ConfigError
 from .range_energy import csda_range_cm
 from .tables import PencilBeamTable
 
-#: The table shipped with ipao (MCsquare Release_1.1 in water, the generic machine).
-DEFAULT_TABLE = Path(__file__).resolve().parents[2] / "data" / "depth_dose_mcsquare.csv"
+#: The table shipped with ipao (MCsquare Release_1.1 in water, the generic machine), in the
+#: data directory (the user's, else the packaged one: :func:`ipao.core.config.data_file`).
+DEFAULT_TABLE_NAME = "depth_dose_mcsquare.csv"
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,7 +96,7 @@ def commissioned_tables(tables: list[PencilBeamTable], beam_model, engine_name: 
 
 
 @lru_cache(maxsize=4)
-def load_commissioned_depth_dose(path: str | Path = DEFAULT_TABLE) -> CommissionedDepthDose:
+def load_commissioned_depth_dose(path: str | Path | None = None) -> CommissionedDepthDose:
     """Read a depth-dose table (CSV: ``energy_mev, depth_lo_cm, depth_hi_cm, idd_gy_cm2``, one
     row per slab, ``#`` header lines, one of them ``# machine = <name>``).
 
@@ -105,9 +106,13 @@ def load_commissioned_depth_dose(path: str | Path = DEFAULT_TABLE) -> Commission
         One line for a missing file, a table without rows, energies not increasing, or slabs
         that do not tile the depth from 0.
     """
+    if path is None:
+        from ..core.config import data_file
+        path = data_file(DEFAULT_TABLE_NAME)
     p = Path(path)
     if not p.is_file():
-        raise ConfigError(f"{p}: commissioned depth-dose table not found")
+        raise ConfigError(f"{p}: commissioned depth-dose table not found (python -m "
+                          "ipao.commission_depth_dose makes it)")
     machine = ""
     for line in p.read_text().splitlines():
         if line.startswith("# machine = "):
