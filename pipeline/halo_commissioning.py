@@ -63,18 +63,24 @@ def ring_shares(dose: np.ndarray, frame, peak_slab: int, fractions=DEPTH_FRACTIO
 
 def ring_summary(diff_points: np.ndarray) -> dict:
     """rms and median differences (ipao - MC, points of %) by region, from an array of shape
-    (spots, depths, rings)."""
-    med = lambda a: [float(x) for x in np.median(a, axis=0)]  # noqa: E731
+    (spots, depths, rings) over :data:`RING_EDGES_CM`'s rings."""
+    ring = np.searchsorted(RING_EDGES_CM, [0.9, 1.2, 2.1])   # the regions' edges, as ring indices
+
+    def med(a):
+        return [float(x) for x in np.median(a, axis=0)]
     return {"rms": float(np.sqrt(np.mean(diff_points**2))),
-            "core": med(diff_points[:, :, :3].sum(-1)),
-            "r_1.2_2.1": med(diff_points[:, :, 4:7].sum(-1)),
-            "beyond_2.1": med(diff_points[:, :, 7:].sum(-1))}
+            "core": med(diff_points[:, :, :ring[0]].sum(-1)),
+            "r_1.2_2.1": med(diff_points[:, :, ring[1]:ring[2]].sum(-1)),
+            "beyond_2.1": med(diff_points[:, :, ring[2]:].sum(-1))}
 
 
 def commission(path: str | Path, values, settings) -> list[dict]:
     """One row per halo value ``k`` (``sigma_n / R0``), from the water spots of
     ``validate_dose(path, settings)`` run with ``pencil-v2`` plus that halo."""
+    import dataclasses
+
     from .dose.engine import engine_options
+    from .evaluate.dose_comparison import integrated_depth_dose
     from .validate_dose import validate_dose
 
     rows = []
@@ -84,25 +90,18 @@ def commission(path: str | Path, values, settings) -> list[dict]:
         def observe(medium, stop, ipao, mc, frame, seen=seen):
             if medium != "water":
                 return
-            from .evaluate.dose_comparison import integrated_depth_dose
             peak = int(np.argmax(integrated_depth_dose(mc, frame)))
             seen.append(100.0 * (ring_shares(ipao, frame, peak) - ring_shares(mc, frame, peak)))
 
         opts = engine_options("pencil-v2").with_(nuclear_halo=float(k),
                                                  name=f"pencil-v2+halo{float(k):g}")
-        s = _with(settings, ipao_engine=opts)
-        validate_dose(path, s, observe=observe)
+        validate_dose(path, dataclasses.replace(settings, ipao_engine=opts), observe=observe)
         d = np.array(seen)
         summ = ring_summary(d)
         rows.append({"nuclear_halo": float(k), "spots": len(seen), "rms_points": summ["rms"],
                      **{f"{reg}_{fr:g}": v for reg in ("core", "r_1.2_2.1", "beyond_2.1")
                         for fr, v in zip(DEPTH_FRACTIONS, summ[reg], strict=True)}})
     return rows
-
-
-def _with(settings, **changes):
-    import dataclasses
-    return dataclasses.replace(settings, **changes)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -73,9 +73,12 @@ class CommissionedDepthDose:
         return total * mixed
 
 
+@lru_cache(maxsize=512)
 def commissioned_table(table: PencilBeamTable, dd: CommissionedDepthDose) -> PencilBeamTable:
     """``table`` with its depth dose (and cumulative) from ``dd`` at the table's energy and
-    depths; the point depth dose is the cumulative's derivative on the table grid."""
+    depths; the point depth dose is the cumulative's derivative on the table grid. Cached by
+    the two objects (both compared by identity, and the water tables are cached themselves), so
+    every field and phase of a file shares one commissioned table per energy."""
     z = table.depth_cm
     cum = dd.cumulative_at(table.energy_mev, z)
     idd = np.maximum(np.gradient(cum, table.step_cm), 0.0)
@@ -118,8 +121,8 @@ def load_commissioned_depth_dose(path: str | Path | None = None) -> Commissioned
         if line.startswith("# machine = "):
             machine = line.split("=", 1)[1].strip()
     try:
-        rows = np.loadtxt(p, delimiter=",", comments="#", skiprows=0, ndmin=2,
-                          usecols=(0, 1, 2, 3), converters=None, encoding="utf-8")
+        rows = np.loadtxt(p, delimiter=",", comments="#", ndmin=2, usecols=(0, 1, 2, 3),
+                          encoding="utf-8")
     except ValueError as exc:
         raise ConfigError(f"{p}: not a depth-dose table ({exc})") from None
     if rows.size == 0:
