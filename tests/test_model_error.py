@@ -7,7 +7,8 @@ import pytest
 import scipy.sparse as sp
 
 from ipao.core.config import load_experiment_config
-from ipao.dose.products import PhaseStack
+from ipao.dose.products import PhaseStack, expected_stack, layer_matrix
+from ipao.dose.scenario_stack import ScenarioStack
 from ipao.model.delivery import scenario_cover_ms
 from ipao.model.motion import CycleSampler
 from ipao.model.prediction import Predictor
@@ -71,7 +72,7 @@ def test_scenario_rows_stacked_and_the_mean_objective():
     diagonal too."""
     data, stack, objset, w, scen, settings = _setup()
     stacks = [stack, PhaseStack(_perturbed(data, 1)), PhaseStack(_perturbed(data, 2))]
-    big = PhaseStack.scenarios_stacked(stacks)
+    big = ScenarioStack(stacks)
     assert (big.n_vox, big.n_spots, big.n_phases) == (3 * stack.n_vox, stack.n_spots, stack.n_phases)
     rng = np.random.default_rng(0)
     phases = rng.integers(0, 10, stack.n_spots)
@@ -95,12 +96,50 @@ def test_scenario_rows_stacked_and_the_mean_objective():
     assert objset.expectation(1) is objset
 
 
+def _rows_end_to_end(mats_per_scenario):
+    """The oracle: one PhaseStack of every phase's scenario matrices stacked by scipy (rows of
+    scenario k at k * n_vox ..), the taller copy ipao built before ScenarioStack."""
+    return PhaseStack([sp.csc_array(sp.vstack(list(ms), format="csc"))
+                       for ms in zip(*mats_per_scenario, strict=True)])
+
+
+def test_scenario_stack_is_the_taller_matrix_bit_for_bit():
+    """Dose, projection, layer matrices and the phase-averaged belief of a ScenarioStack equal
+    those of the scenarios' rows copied into one taller CSC, to the last bit, and the controller
+    run on either makes the same decisions and dose."""
+    data, stack, objset, w, scen, settings = _setup()
+    mats = [data.dose_influence, _perturbed(data, 1), _perturbed(data, 2)]
+    stacks = [stack, PhaseStack(mats[1]), PhaseStack(mats[2])]
+    mine, tall = ScenarioStack(stacks), _rows_end_to_end(mats)
+    assert mine.n_vox == tall.n_vox and mine.nnz == tall.nnz
+    rng = np.random.default_rng(5)
+    spots = rng.choice(stack.n_spots, 17, replace=False)
+    phases = rng.integers(0, 10, spots.size)
+    x = rng.uniform(0.0, 2.0, spots.size)
+    np.testing.assert_array_equal(mine.dose(phases, x, spots=spots), tall.dose(phases, x, spots=spots))
+    r = rng.normal(size=mine.n_vox)
+    np.testing.assert_array_equal(mine.project(phases, r, spots=spots), tall.project(phases, r, spots=spots))
+    for a, b in zip(mine.layer_matrix(spots, phases), layer_matrix(tall, spots, phases), strict=True):
+        np.testing.assert_array_equal(a, b)
+    occupancy = rng.dirichlet(np.ones(10))
+    e_mine, e_tall = expected_stack(mine, occupancy), expected_stack(tall, occupancy)
+    assert expected_stack(mine, occupancy) is e_mine
+    np.testing.assert_array_equal(e_mine.dose(0, x, spots=spots), e_tall.dose(0, x, spots=spots))
+    model = objset.expectation(3)
+    a = run_ipao(mine, data.spots, model, w, scen, CFG.timing, settings, truth=stack)
+    b = run_ipao(tall, data.spots, model, w, scen, CFG.timing, settings, truth=stack)
+    np.testing.assert_array_equal(a.weights, b.weights)
+    np.testing.assert_array_equal(a.dose, b.dose)
+    with pytest.raises(ValueError, match="different shapes"):
+        ScenarioStack([stack, stack.restricted(np.arange(3))])
+
+
 def test_the_mean_over_identical_scenarios_is_the_single_scenario_controller():
     """Three copies of the model's rows with the mean objective: the same problem, so the same
     layer weights (to the solver's rounding)."""
     data, stack, objset, w, scen, settings = _setup()
     ref = run_ipao(stack, data.spots, objset, w, scen, CFG.timing, settings)
-    big = PhaseStack.scenarios_stacked([stack, stack, stack])
+    big = ScenarioStack([stack, stack, stack])
     got = run_ipao(big, data.spots, objset.expectation(3), w, scen, CFG.timing, settings,
                    truth=stack)
     np.testing.assert_allclose(got.weights, ref.weights, rtol=1e-5, atol=1e-9 * ref.weights.max())

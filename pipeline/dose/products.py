@@ -168,46 +168,6 @@ class PhaseStack:
         out._colmap = None
         return out
 
-    @classmethod
-    def scenarios_stacked(cls, stacks: list[PhaseStack]) -> PhaseStack:
-        """One stack whose rows are those of ``stacks`` one after the other (rows
-        ``k * n_vox .. (k + 1) * n_vox - 1`` are scenario k's), the same spots and phases.
-
-        The dose of a spot in a phase is then every scenario's dose of it at once: a controller
-        that plans on the expectation over error scenarios (:meth:`ipao.optimize.objectives.
-        ObjectiveSet.expectation`) runs on it unchanged. Entries keep their order within each
-        scenario's column, so each scenario's rows of a product are that scenario's product.
-        """
-        if not stacks:
-            raise ValueError("no stacks")
-        first = stacks[0]
-        for st in stacks:
-            if (st.n_vox, st.n_spots, st.n_phases) != (first.n_vox, first.n_spots, first.n_phases):
-                raise ValueError("stacks of different shapes")
-            if not st.is_compact:
-                raise ValueError("scenarios_stacked needs compact stacks")
-        k_all = len(stacks)
-        if k_all * first.n_vox >= 2**31:
-            raise ValueError("too many rows for int32 row indices")
-        counts = [np.diff(st.indptr) for st in stacks]
-        total = np.sum(counts, axis=0)
-        indptr = np.concatenate([[0], np.cumsum(total, dtype=np.int64)])
-        data = np.empty(int(indptr[-1]), dtype=np.float32)
-        indices = np.empty(int(indptr[-1]), dtype=np.int32)
-        before = np.zeros_like(total)
-        for k, st in enumerate(stacks):
-            shift = indptr[:-1] + before - st.indptr[:-1]  # destination - source, per column
-            dest = np.repeat(shift, counts[k]) + np.arange(st.indptr[-1], dtype=np.int64)
-            data[dest] = st.data[:st.indptr[-1]]
-            indices[dest] = st.indices[:st.indptr[-1]] + np.int32(k * first.n_vox)
-            before += counts[k]
-            del dest
-        out = object.__new__(cls)
-        out.n_vox, out.n_spots, out.n_phases = k_all * first.n_vox, first.n_spots, first.n_phases
-        out.data, out.indices, out.indptr = data, indices, indptr
-        out._colmap = None
-        return out
-
     @property
     def is_compact(self) -> bool:
         """True when column ``s * n_spots + k`` of ``indptr`` is spot k in phase s (no map)."""
@@ -383,7 +343,10 @@ def _layer_csr(data, indices, indptr, cols, mark, block=LAYER_FILL_BLOCK):
 def layer_matrix(stack: PhaseStack, spots: np.ndarray, phases: np.ndarray):
     """A stack's (spot, phase) columns on the rows they touch: ``rows, rptr, ridx, rdata``.
 
-    See :func:`_layer_csr` (a fresh scratch map per call keeps this safe under threads)."""
+    See :func:`_layer_csr` (a fresh scratch map per call keeps this safe under threads). A
+    :class:`ipao.dose.scenario_stack.ScenarioStack` gives its members' blocks end to end."""
+    if not isinstance(stack, PhaseStack):
+        return stack.layer_matrix(spots, phases)
     cols = stack.columns(spots, np.broadcast_to(np.asarray(phases), np.shape(spots)))
     mark = np.zeros(stack.n_vox, dtype=np.int32)
     return _layer_csr(stack.data, stack.indices, stack.indptr,
@@ -399,6 +362,8 @@ def expected_stack(stack: PhaseStack, occupancy: np.ndarray) -> PhaseStack:
     occupancy and kept on the stack (:meth:`PhaseStack` attribute ``_expected``): one pass over
     every phase's nonzeros, and about 1.3 phases' worth of memory (the union of the phases' rows).
     """
+    if not isinstance(stack, PhaseStack):  # a ScenarioStack: every member's, rows end to end
+        return stack.expected(occupancy)
     occupancy = np.asarray(occupancy, dtype=np.float64)
     key = occupancy.tobytes()
     cache = getattr(stack, "_expected", None)

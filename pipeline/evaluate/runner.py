@@ -269,42 +269,54 @@ def _beyond_models(spec: RunSpec, ctx: WorkerContext) -> tuple:
     return _MODELS[1]
 
 
-#: The true (perturbed) dose of the last uncertainty scenario this process delivered on.
-_TRUTH: tuple[tuple, PhaseStack] | None = None
+#: The perturbed doses this process holds, by (spot file, scenario name): the run's truth and
+#: the error scenarios of IPAO's model, one copy each even when the truth is one of them.
+_ERROR_DOSE: dict[tuple[str, str], PhaseStack] = {}
 #: IPAO's expectation model of the last variant with model errors: (stack, objective).
 _MODEL: tuple[tuple, tuple] | None = None
 
 
+def _error_doses(spec: RunSpec) -> dict[str, PhaseStack]:
+    """The perturbed doses ``spec`` needs (its truth, and its IPAO model's error scenarios), by
+    name; those the last run held and this one does not are freed before any is read (P114: 4.9
+    GB each)."""
+    from ..core.store import read_uncertainty_dose
+    from ..dose.uncertainty import parse_scenario
+
+    names = [parse_scenario(spec.uncertainty).name] if spec.uncertainty else []
+    if "ipao" in spec.methods:
+        names += [e for e in spec.model_errors if e not in names]
+    keys = [(spec.spot_file, n) for n in names]
+    for key in [k for k in _ERROR_DOSE if k not in keys]:
+        del _ERROR_DOSE[key]
+    for key in keys:
+        if key not in _ERROR_DOSE:
+            _ERROR_DOSE[key] = PhaseStack(read_uncertainty_dose(*key)[1])
+    return {k[1]: _ERROR_DOSE[k] for k in keys}
+
+
 def _truth_stack(spec: RunSpec) -> PhaseStack | None:
     """The dose the patient receives under ``spec.uncertainty`` (None: the nominal)."""
-    global _TRUTH
     if not spec.uncertainty:
         return None
-    key = (spec.spot_file, spec.uncertainty)
-    if _TRUTH is not None and _TRUTH[0] == key:
-        return _TRUTH[1]
-    _TRUTH = None  # free the last one before reading the next
-    from ..core.store import read_uncertainty_dose
-    _TRUTH = (key, PhaseStack(read_uncertainty_dose(spec.spot_file, spec.uncertainty)[1]))
-    return _TRUTH[1]
+    from ..dose.uncertainty import parse_scenario
+    return _error_doses(spec)[parse_scenario(spec.uncertainty).name]
 
 
-def _ipao_model(spec: RunSpec, ctx: WorkerContext) -> tuple[PhaseStack, ObjectiveSet]:
+def _ipao_model(spec: RunSpec, ctx: WorkerContext):
     """IPAO's dose model and objective for a variant with ``model_errors``: the nominal and
-    those scenarios' rows stacked, with the mean of the objective over them (docs/method.md
-    §7.5.3); built once per process."""
+    those scenarios' rows end to end (:class:`ipao.dose.scenario_stack.ScenarioStack`, sharing
+    the run's nominal stack and truth), with the mean of the objective over them
+    (docs/method.md §7.5.3)."""
     global _MODEL
-    errors = spec.model_errors
-    key = (spec.spot_file, errors)
-    if _MODEL is not None and _MODEL[0] == key:
-        return _MODEL[1]
-    _MODEL = None
-    from ..core.store import read_uncertainty_dose
-    stacks = [ctx.stack] + [PhaseStack(read_uncertainty_dose(spec.spot_file, e)[1])
-                            for e in errors]
-    model = PhaseStack.scenarios_stacked(stacks)
-    del stacks
-    _MODEL = (key, (model, ctx.objset.expectation(1 + len(errors))))
+    from ..dose.scenario_stack import ScenarioStack
+
+    doses = _error_doses(spec)
+    members = [ctx.stack] + [doses[e] for e in spec.model_errors]
+    key = (spec.spot_file, tuple(id(m) for m in members))
+    if _MODEL is None or _MODEL[0] != key:
+        _MODEL = None
+        _MODEL = (key, (ScenarioStack(members), ctx.objset.expectation(len(members))))
     return _MODEL[1]
 
 

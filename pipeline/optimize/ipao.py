@@ -222,8 +222,8 @@ def run_ipao(stack: PhaseStack, spots: SpotTable, objset, planned: np.ndarray,
         uncertainty`; same spots and phases, ``truth.n_vox`` rows): the returned dose is the
         delivered weights in the true phases through it, while the controller plans and counts
         what it has delivered through ``stack``, its model, as it would in a clinic. ``stack``
-        may then hold several scenarios' rows for an objective over them (:meth:`PhaseStack.
-        scenarios_stacked`). Default: the model is the truth (the study's controller, bit for bit).
+        may then hold several scenarios' rows for an objective over them (:class:`ipao.dose.
+        scenario_stack.ScenarioStack`). Default: the model is the truth (the study's controller, bit for bit).
     """
     if plan_spots is not None:
         # run on the plan's spots, then put the record back on the grid

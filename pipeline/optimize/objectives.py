@@ -175,8 +175,8 @@ class ObjectiveSet:
 
     def expectation(self, n_scenarios: int) -> ObjectiveSet:
         """The mean of this objective over ``n_scenarios`` dose vectors laid end to end
-        (rows ``k * n_vox ..`` are scenario k's, as :meth:`ipao.dose.products.PhaseStack.
-        scenarios_stacked` gives them): every term repeated once per scenario on that
+        (rows ``k * n_vox ..`` are scenario k's, as :class:`ipao.dose.scenario_stack.
+        ScenarioStack` gives them): every term repeated once per scenario on that
         scenario's rows with its coefficients divided by the count. Its value, gradient and
         Hessian on the stacked dose are those of ``mean_k f(d_k)``; with one scenario it is this
         objective."""
