@@ -174,3 +174,38 @@ def test_cli_refuses_bad_uncertainty_in_one_line(tiny_copy):
     r = CliRunner().invoke(app, ["generate", "--extend", str(tiny_copy.with_name("nope.h5")),
                                  "--uncertainty", "lung"])
     assert r.exit_code == 2 and "no such spot-data file" in r.output
+
+
+def test_a_disk_too_small_for_the_perturbed_dose_is_refused_before_any_work(tiny_copy, monkeypatch):
+    """The space asked for is the nominal dose's bytes per scenario (the factor measured on P101
+    and P114); with less free than that the CLI refuses in one line, exits 2 and writes no file."""
+    import collections
+
+    import h5py
+    from typer.testing import CliRunner
+
+    from ipao.cli.main import app
+    from ipao.core.store import (
+        PERTURBED_SIZE_FACTOR,
+        check_room_for_uncertainty,
+        list_uncertainty,
+        uncertainty_dir,
+    )
+
+    with h5py.File(tiny_copy, "r") as h5:
+        nominal = sum(ds.nbytes for ph in h5["dose"].values() if isinstance(ph, h5py.Group)
+                      for ds in ph.values())
+    assert nominal > 0
+    assert check_room_for_uncertainty(tiny_copy, 3) == 3 * int(nominal * PERTURBED_SIZE_FACTOR)
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr("shutil.disk_usage", lambda p: usage(0, 0, 2 * nominal))
+    assert check_room_for_uncertainty(tiny_copy, 1) < 2 * nominal   # one fits
+    r = CliRunner().invoke(app, ["generate", "--extend", str(tiny_copy), "--uncertainty",
+                                 "z+3mm,range+3.5%", "--quiet"])
+    assert r.exit_code == 2, r.output
+    assert "2 perturbed dose scenario(s) need about" in r.output and "are free" in r.output
+    errors = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "Traceback" not in r.output
+    assert list_uncertainty(tiny_copy) == []
+    d = uncertainty_dir(tiny_copy)
+    assert not d.exists() or not any(d.iterdir())

@@ -77,8 +77,9 @@ def write_perturbed(spot_file: str | Path, name: str, patient, plan, voxel_index
     them beside ``spot_file``, one sidecar per scenario (written as it is computed)."""
     from ..core.progress import progress_bar as tqdm
     from ..core.provenance import provenance
-    from ..core.store import write_uncertainty_dose
+    from ..core.store import check_room_for_uncertainty, write_uncertainty_dose
 
+    check_room_for_uncertainty(spot_file, len(scenarios))
     bar = tqdm(total=len(scenarios) * N_PHASES, desc=f"perturbed dose {name}", unit="phase",
                disable=not progress)
     n_vox, n_spots = int(np.asarray(voxel_index).size), int(plan.n_spots)

@@ -50,7 +50,10 @@ from .spot_data import (
 )
 from .typed import open_h5, typed_attr, typed_value
 from .uncertainty import (
+    PERTURBED_SIZE_FACTOR,
+    check_room_for_uncertainty,
     list_uncertainty,
+    nominal_dose_bytes,
     read_robust_stack,
     read_uncertainty_dose,
     uncertainty_attrs,
@@ -60,7 +63,10 @@ from .uncertainty import (
 )
 
 __all__ = [
+    "PERTURBED_SIZE_FACTOR",
+    "check_room_for_uncertainty",
     "list_uncertainty",
+    "nominal_dose_bytes",
     "read_robust_stack",
     "read_uncertainty_dose",
     "uncertainty_attrs",

@@ -11,6 +11,7 @@ of a regenerated spot file is refused.
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -52,6 +53,53 @@ def list_uncertainty(path: str | Path) -> list[str]:
     if not d.is_dir():
         return []
     return sorted(f.stem for f in d.glob("*.h5") if not f.name.startswith("."))
+
+
+#: A perturbed scenario's file over the nominal dose's bytes: P101 0.98-1.03, P114 0.96-1.04
+#: (8 scenarios each, measured); the margin covers the largest.
+PERTURBED_SIZE_FACTOR = 1.05
+
+
+def nominal_dose_bytes(path: str | Path) -> int:
+    """Bytes of a spot file's nominal dose-influence arrays (every phase's ``dose/`` datasets):
+    what one copy of it takes on disk and, read into a stack, in memory."""
+    total = 0
+    with open_h5(path) as h5:
+        if "dose" in h5:
+            for phase in h5["dose"].values():
+                if isinstance(phase, h5py.Group):
+                    total += sum(ds.size * ds.dtype.itemsize for ds in phase.values()
+                                 if isinstance(ds, h5py.Dataset))
+    return int(total)
+
+
+def check_room_for_uncertainty(path: str | Path, n_scenarios: int) -> int:
+    """Refuse, before anything is computed, to write ``n_scenarios`` perturbed doses that the
+    disk cannot hold (P114's ``lung`` set is 40 GB); returns the bytes expected.
+
+    Each scenario is about the size of the spot file's nominal dose (its ``dose/`` datasets)
+    times :data:`PERTURBED_SIZE_FACTOR`. A full disk would otherwise stop the run hours in, after
+    the scenarios that fitted.
+
+    Raises
+    ------
+    StoreError
+        One line: the space needed and free, and how to need less.
+    """
+    nominal = nominal_dose_bytes(path)
+    need = int(nominal * PERTURBED_SIZE_FACTOR) * int(n_scenarios)
+    folder = uncertainty_dir(path)
+    probe = folder if folder.is_dir() else folder.parent
+    free = shutil.disk_usage(probe).free
+    if need > free:
+        def size(n: float) -> str:
+            return f"{n / 1e9:.1f} GB" if n >= 1e9 else f"{n / 1e6:.0f} MB"
+        raise StoreError(
+            f"{folder}: {n_scenarios} perturbed dose scenario(s) need about {size(need)} "
+            f"({size(nominal * PERTURBED_SIZE_FACTOR)} each), {size(free)} are free: "
+            "generate fewer at a time (--uncertainty NAME,...), delete scenarios no run needs, or "
+            "free space")
+    return need
 
 
 def write_uncertainty_dose(path: str | Path, attrs: dict, phases: Iterable,
