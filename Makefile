@@ -32,6 +32,9 @@ BEYOND_SCENARIOS ?= 200
 # setup and range errors (issue 36): the error set, breathing scenarios per error scenario
 BEYOND_UNCERTAINTY ?= lung
 BEYOND_UNCERTAINTY_SCENARIOS ?= 50
+# 1: delete each phantom's perturbed dose after its runs (disk for one phantom's set at a time)
+BEYOND_DROP_PERTURBED ?= 0
+DROP_FLAG = $(if $(filter 1,$(BEYOND_DROP_PERTURBED)),--drop-perturbed)
 
 .PHONY: all install test test-all reproduce reproduce-quick ablations beyond beyond-quick beyond-uncertainty bench bench-dicom dicom-roundtrip plan-roundtrip mc-env lint clean help
 
@@ -45,7 +48,8 @@ help:
 	@echo "make beyond           the study under irregular breathing and delivery-time uncertainty"
 	@echo "                      (existing data files, BEYOND_SCENARIOS), then under setup and range"
 	@echo "                      errors (BEYOND_UNCERTAINTY, BEYOND_UNCERTAINTY_SCENARIOS) -> results/beyond/"
-	@echo "make beyond-uncertainty  the setup and range error runs alone"
+	@echo "make beyond-uncertainty  the setup and range error runs alone (BEYOND_DROP_PERTURBED=1:"
+	@echo "                      one phantom's perturbed dose on disk at a time)"
 	@echo "make bench            solver and replay benchmarks -> results/bench.json, then the"
 	@echo "                      clinical-size DICOM import -> results/bench_dicom.json"
 	@echo "make dicom-roundtrip  P101 -> DICOM -> ipao import, the study on both (20 scenarios)"
@@ -94,11 +98,11 @@ reproduce-quick: $(STAMP)
 beyond: $(STAMP)
 	$(BIN)/python -m ipao.beyond --phantoms $(BEYOND_PHANTOMS) --scenarios $(BEYOND_SCENARIOS) \
 		--workers $(WORKERS) --uncertainty "$(BEYOND_UNCERTAINTY)" \
-		--uncertainty-scenarios $(BEYOND_UNCERTAINTY_SCENARIOS)
+		--uncertainty-scenarios $(BEYOND_UNCERTAINTY_SCENARIOS) $(DROP_FLAG)
 
 beyond-uncertainty: $(STAMP)
 	$(BIN)/python -m ipao.beyond --phantoms $(BEYOND_PHANTOMS) --workers $(WORKERS) --only-uncertainty \
-		--uncertainty "$(BEYOND_UNCERTAINTY)" --uncertainty-scenarios $(BEYOND_UNCERTAINTY_SCENARIOS)
+		--uncertainty "$(BEYOND_UNCERTAINTY)" --uncertainty-scenarios $(BEYOND_UNCERTAINTY_SCENARIOS) $(DROP_FLAG)
 
 beyond-quick: $(STAMP)
 	$(BIN)/python -m ipao.beyond --phantoms tiny --scenarios 20 --workers $(WORKERS) --results results/quick \

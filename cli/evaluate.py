@@ -124,6 +124,8 @@ def evaluate(
     if errors:
         for name in (f"uncertainty_{tag}.csv", f"uncertainty_{tag}.png"):
             check_output_path(out / name, inputs=[spot_file, config])
+    if scheduler is None and dask_local is None:
+        workers = _workers_for_memory(spot_file, workers, errors, ablation, ablations)
     try:
         executor = make_executor(workers, scheduler, dask_local)
     except (OSError, TimeoutError) as exc:
@@ -149,6 +151,27 @@ def evaluate(
         executor.close()
     if errors:
         _uncertainty_report(out, spot_file, config, tag, errors)
+
+
+def _workers_for_memory(spot_file: Path, workers: int, errors: list[str], ablation, ablations) -> int:
+    """``--workers`` lowered to what the memory holds (ipao.evaluate.worker_memory), said in one
+    line."""
+    from ipao.core.config import load_ablations
+    from ipao.dose.uncertainty import scenario_list
+    from ipao.evaluate.worker_memory import fitted_workers
+
+    model_errors: tuple[str, ...] = ()
+    if ablation is not None:
+        try:
+            variant = load_ablations(ablations).get(ablation)
+            if variant is not None and variant.model_errors:
+                model_errors = tuple(s.name for s in scenario_list(variant.model_errors))
+        except IpaoError:
+            pass  # evaluate_file names the problem
+    n, warning = fitted_workers(spot_file, workers, errors, model_errors)
+    if warning:
+        typer.echo(warning, err=True)
+    return n
 
 
 def _error_names(spec: str) -> list[str]:

@@ -118,6 +118,20 @@ def uncertainty_report(results: Path, phantoms: list[str], errors: str, n_scenar
     uncertainty_figure(table, out / "uncertainty.png")
 
 
+def _drop_perturbed(h5: Path, errors: str) -> None:
+    """Delete the sidecar files of ``errors`` for spot file ``h5`` (see ``--drop-perturbed``)."""
+    from .core.store import uncertainty_file
+    from .dose.uncertainty import scenario_list
+
+    freed = 0
+    for e in scenario_list(errors):
+        f = uncertainty_file(h5, e.name)
+        if f.is_file():
+            freed += f.stat().st_size
+            f.unlink()
+    print(f"dropped the perturbed dose of {h5.name} ({freed / 1e9:.1f} GB)", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ipao.beyond", description=__doc__.splitlines()[0])
     ap.add_argument("--phantoms", nargs="+", default=["P101", "P111", "P114"])
@@ -130,6 +144,10 @@ def main(argv: list[str] | None = None) -> int:
                          "ipao generate --uncertainty); 'none' skips them")
     ap.add_argument("--uncertainty-scenarios", type=int, default=50,
                     help="breathing scenarios per error scenario and method family")
+    ap.add_argument("--drop-perturbed", action="store_true",
+                    help="delete a phantom's perturbed dose once its uncertainty runs are done, "
+                         "so that the disk holds one phantom's at a time (P114's lung set: 40 GB; "
+                         "ipao generate --uncertainty makes it again, and a later run re-runs them)")
     ap.add_argument("--only-uncertainty", action="store_true",
                     help="run the uncertainty stages only (not the breathing models)")
     ap.add_argument("--data", type=Path, default=None,
@@ -167,18 +185,25 @@ def main(argv: list[str] | None = None) -> int:
                   f"generate --phantom {ph} --extra-amplitudes 1.15,1.3 --extend "
                   f"{data / f'{ph}.h5'}`)", file=sys.stderr, flush=True)
     results = args.results.resolve()
-    stages = [] if args.only_uncertainty else plan_beyond_stages(
-        args.phantoms, args.scenarios, args.workers, data, results)
+    # one group per phantom for the uncertainty stages, so that --drop-perturbed can free a
+    # phantom's perturbed dose before the next one's is computed
+    groups = [[] if args.only_uncertainty else plan_beyond_stages(
+        args.phantoms, args.scenarios, args.workers, data, results)]
     if with_errors:
-        stages += plan_uncertainty_stages(args.phantoms, args.uncertainty,
-                                          args.uncertainty_scenarios, args.workers, data, results)
+        groups += [plan_uncertainty_stages([ph], args.uncertainty, args.uncertainty_scenarios,
+                                           args.workers, data, results) for ph in args.phantoms]
     stamps = results / "beyond" / ".stamps"
     stamps.mkdir(parents=True, exist_ok=True)
     source = source_fingerprint()
     t_all = time.perf_counter()
-    rc, timings = run_stages(stages, stamps, source, args.force)
-    if rc != 0:
-        return rc
+    timings = []
+    for k, group in enumerate(groups):
+        rc, done = run_stages(group, stamps, source, args.force)
+        timings += done
+        if rc != 0:
+            return rc
+        if k > 0 and args.drop_perturbed:
+            _drop_perturbed(data / f"{args.phantoms[k - 1]}.h5", args.uncertainty)
 
     from .core.atomic import atomic_output, write_frame_atomic
     from .core.errors import IpaoError

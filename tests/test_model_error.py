@@ -258,12 +258,21 @@ def test_make_beyond_uncertainty_on_tiny(tiny_errors, tmp_path):
     import pandas as pd
 
     from ipao.beyond import main
+    from ipao.core.store import list_uncertainty
 
+    data = tmp_path / "data"
+    data.mkdir()
+    shutil.copy(tiny_errors, data / "tiny.h5")
+    for side in ("tiny.plans", "tiny.uncertainty"):
+        shutil.copytree(tiny_errors.with_name(side), data / side)
     results = tmp_path / "results"
     errors = "range+3.5%,range-3.5%,z+3mm"
-    assert main(["--phantoms", "tiny", "--workers", "1", "--data", str(tiny_errors.parent),
+    assert main(["--phantoms", "tiny", "--workers", "1", "--data", str(data),
                  "--results", str(results), "--only-uncertainty", "--uncertainty", errors,
-                 "--uncertainty-scenarios", "3"]) == 0
+                 "--uncertainty-scenarios", "3", "--drop-perturbed"]) == 0
+    # the perturbed dose was used, then dropped (--drop-perturbed), the source's kept
+    assert list_uncertainty(data / "tiny.h5") == []
+    assert len(list_uncertainty(tiny_errors)) == 3
     t = pd.read_csv(results / "beyond" / "uncertainty.csv", comment="#")
     assert set(t["uncertainty"]) == {"nominal", "range+3.5%", "range-3.5%", "z+3mm", "worst"}
     assert set(t["method"]) == {"4dro", "ipo", "ipro", "ipao", "4dro-robust",
