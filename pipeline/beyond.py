@@ -118,6 +118,19 @@ def uncertainty_report(results: Path, phantoms: list[str], errors: str, n_scenar
     uncertainty_figure(table, out / "uncertainty.png")
 
 
+def _write_run_info(path: Path, argv, timings, total_s: float) -> None:
+    """The command, commit and every stage's status and seconds of a run, as JSON."""
+    from .core.atomic import atomic_output
+    from .core.provenance import git_commit
+
+    info = {"command": "python -m ipao.beyond " + " ".join(argv if argv is not None else sys.argv[1:]),
+            "git_commit": git_commit(), "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            "stages": [{"stage": n, "status": s, "seconds": round(dt, 1)} for n, s, dt in timings],
+            "total_seconds": round(total_s, 1)}
+    with atomic_output(path) as fh:
+        fh.write(json.dumps(info, indent=1))
+
+
 def _drop_perturbed(h5: Path, errors: str) -> None:
     """Delete the sidecar files of ``errors`` for spot file ``h5`` (see ``--drop-perturbed``)."""
     from .core.store import uncertainty_file
@@ -205,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         if k > 0 and args.drop_perturbed:
             _drop_perturbed(data / f"{args.phantoms[k - 1]}.h5", args.uncertainty)
 
-    from .core.atomic import atomic_output, write_frame_atomic
+    from .core.atomic import write_frame_atomic
     from .core.errors import IpaoError
     from .core.provenance import git_commit
     from .report.beyond import MODELS, beyond_figure, beyond_table
@@ -220,6 +233,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         print(f"table {out / 'uncertainty.csv'}, figure {out / 'uncertainty.png'}")
     if args.only_uncertainty:
+        _write_run_info(out / "uncertainty_run_info.json", argv, timings, time.perf_counter() - t_all)
         return 0
     try:
         table = beyond_table(results, cfg.prescription_gy, args.phantoms)
@@ -231,13 +245,7 @@ def main(argv: list[str] | None = None) -> int:
               + json.dumps({m.name: m.description for m in MODELS}))
     write_frame_atomic(out / "beyond.csv", table.round(4), header)
     beyond_figure(table, out / "beyond.png")
-    total = time.perf_counter() - t_all
-    info = {"command": "python -m ipao.beyond " + " ".join(argv if argv is not None else sys.argv[1:]),
-            "git_commit": git_commit(), "finished_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "stages": [{"stage": n, "status": s, "seconds": round(dt, 1)} for n, s, dt in timings],
-            "total_seconds": round(total, 1)}
-    with atomic_output(out / "run_info.json") as fh:
-        fh.write(json.dumps(info, indent=1))
+    _write_run_info(out / "run_info.json", argv, timings, time.perf_counter() - t_all)
     print("\nstage timings:")
     for name, status, dt in timings:
         print(f"  {name:<44s} {status:<28s} {dt:8.1f} s")

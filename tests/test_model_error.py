@@ -273,6 +273,11 @@ def test_make_beyond_uncertainty_on_tiny(tiny_errors, tmp_path):
     # the perturbed dose was used, then dropped (--drop-perturbed), the source's kept
     assert list_uncertainty(data / "tiny.h5") == []
     assert len(list_uncertainty(tiny_errors)) == 3
+    # the uncertainty-only driver records its stages (names, status, seconds)
+    import json
+    info = json.loads((results / "beyond" / "uncertainty_run_info.json").read_text())
+    assert [s["stage"] for s in info["stages"]][:2] == ["perturbed dose tiny", "optimize tiny (4dro-robust)"]
+    assert all(s["seconds"] >= 0 for s in info["stages"]) and "--drop-perturbed" in info["command"]
     t = pd.read_csv(results / "beyond" / "uncertainty.csv", comment="#")
     assert set(t["uncertainty"]) == {"nominal", "range+3.5%", "range-3.5%", "z+3mm", "worst"}
     assert set(t["method"]) == {"4dro", "ipo", "ipro", "ipao", "4dro-robust",
