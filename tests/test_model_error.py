@@ -104,7 +104,7 @@ def _rows_end_to_end(mats_per_scenario):
 
 
 def test_scenario_stack_is_the_taller_matrix_bit_for_bit():
-    """Dose, projection, layer matrices and the phase-averaged belief of a ScenarioStack equal
+    """Dose, layer matrices and the phase-averaged belief of a ScenarioStack equal
     those of the scenarios' rows copied into one taller CSC, to the last bit, and the controller
     run on either makes the same decisions and dose."""
     data, stack, objset, w, scen, settings = _setup()
@@ -117,8 +117,6 @@ def test_scenario_stack_is_the_taller_matrix_bit_for_bit():
     phases = rng.integers(0, 10, spots.size)
     x = rng.uniform(0.0, 2.0, spots.size)
     np.testing.assert_array_equal(mine.dose(phases, x, spots=spots), tall.dose(phases, x, spots=spots))
-    r = rng.normal(size=mine.n_vox)
-    np.testing.assert_array_equal(mine.project(phases, r, spots=spots), tall.project(phases, r, spots=spots))
     for a, b in zip(mine.layer_matrix(spots, phases), layer_matrix(tall, spots, phases), strict=True):
         np.testing.assert_array_equal(a, b)
     occupancy = rng.dirichlet(np.ones(10))

@@ -8,28 +8,16 @@ nominal dose twice, and the copy's index arithmetic another two stacks' worth of
 (618 million nonzeros per scenario, 4.9 GB) nominal plus two range errors needed about 40 GB at
 its peak and 25 GB after, more than the machine's 24. :class:`ScenarioStack` keeps the members
 as they are, shares them with whoever else holds them (the run's nominal stack, the perturbed
-dose the patient receives), and gives the products of the taller matrix member by member, in
-the same order of summation, so every number is the one the copy gave, bit for bit.
+dose the patient receives), and gives the products the controller takes of the taller matrix
+(the dose, a layer's matrix, the phase-averaged belief) member by member, in the same order of
+summation, so every number is the one the copy gave, bit for bit.
 """
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
 from .products import PhaseStack, expected_stack, layer_matrix
-
-
-@numba.njit(cache=True, nogil=True)
-def _project_on(data, indices, indptr, cols, r, out):
-    """``out[i] += column cols[i] . r``, summed on from ``out[i]``'s value in the column's order
-    (so that members visited one after the other sum like one column of the taller matrix)."""
-    for i in range(cols.size):
-        c = cols[i]
-        acc = out[i]
-        for j in range(indptr[c], indptr[c + 1]):
-            acc += np.float64(data[j]) * r[indices[j]]
-        out[i] = acc
 
 
 class ScenarioStack:
@@ -79,19 +67,6 @@ class ScenarioStack:
             out = np.zeros(self.n_vox)
         for k, st in enumerate(self.members):
             st.dose(phases, weights, spots=spots, out=out[self._rows(k)])
-        return out
-
-    def project(self, phases: np.ndarray, residual: np.ndarray,
-                spots: np.ndarray | None = None) -> np.ndarray:
-        """``g_i = p_{spots_i}^{phases_i} . residual`` over all scenarios' rows, (len(spots),)."""
-        residual = np.ascontiguousarray(residual, dtype=np.float64)
-        if spots is None:
-            spots = np.arange(self.n_spots)
-        phases = np.broadcast_to(np.asarray(phases, dtype=np.int64), np.shape(spots))
-        out = np.zeros(np.size(spots))
-        for k, st in enumerate(self.members):
-            cols = np.ascontiguousarray(st.columns(spots, phases), dtype=np.int64)
-            _project_on(st.data, st.indices, st.indptr, cols, residual[self._rows(k)], out)
         return out
 
     def layer_matrix(self, spots: np.ndarray, phases: np.ndarray):
