@@ -62,10 +62,11 @@ PERTURBED_SIZE_FACTOR = 1.05
 
 def nominal_dose_bytes(path: str | Path) -> int:
     """Bytes of a spot file's nominal dose-influence arrays (every phase's ``dose/`` datasets):
-    what one copy of it takes on disk and, read into a stack, in memory."""
+    what one copy of it takes on disk and, read into a stack, in memory. A file without a
+    ``dose`` group counts 0 (the readers name what is wrong with it)."""
     total = 0
     with open_h5(path) as h5:
-        if "dose" in h5:
+        if isinstance(h5.get("dose"), h5py.Group):
             for phase in h5["dose"].values():
                 if isinstance(phase, h5py.Group):
                     total += sum(ds.size * ds.dtype.itemsize for ds in phase.values()
