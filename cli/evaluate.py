@@ -157,15 +157,13 @@ def _workers_for_memory(spot_file: Path, workers: int, errors: list[str], ablati
     """``--workers`` lowered to what the memory holds (ipao.evaluate.worker_memory), said in one
     line."""
     from ipao.core.config import load_ablations
-    from ipao.dose.uncertainty import scenario_list
+    from ipao.evaluate.runner import model_error_names
     from ipao.evaluate.worker_memory import fitted_workers
 
     model_errors: tuple[str, ...] = ()
     if ablation is not None:
         try:
-            variant = load_ablations(ablations).get(ablation)
-            if variant is not None and variant.model_errors:
-                model_errors = tuple(s.name for s in scenario_list(variant.model_errors))
+            model_errors = model_error_names(load_ablations(ablations).get(ablation))
         except IpaoError:
             pass  # evaluate_file names the problem
     n, warning = fitted_workers(spot_file, workers, errors, model_errors)

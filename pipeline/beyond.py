@@ -198,25 +198,26 @@ def main(argv: list[str] | None = None) -> int:
                   f"generate --phantom {ph} --extra-amplitudes 1.15,1.3 --extend "
                   f"{data / f'{ph}.h5'}`)", file=sys.stderr, flush=True)
     results = args.results.resolve()
-    # one group per phantom for the uncertainty stages, so that --drop-perturbed can free a
-    # phantom's perturbed dose before the next one's is computed
-    groups = [[] if args.only_uncertainty else plan_beyond_stages(
-        args.phantoms, args.scenarios, args.workers, data, results)]
+    # (phantom, stages): the breathing models first, then one group per phantom's uncertainty
+    # stages, so that --drop-perturbed can free a phantom's perturbed dose before the next one's
+    # is computed
+    groups = [(None, [] if args.only_uncertainty else plan_beyond_stages(
+        args.phantoms, args.scenarios, args.workers, data, results))]
     if with_errors:
-        groups += [plan_uncertainty_stages([ph], args.uncertainty, args.uncertainty_scenarios,
-                                           args.workers, data, results) for ph in args.phantoms]
+        groups += [(ph, plan_uncertainty_stages([ph], args.uncertainty, args.uncertainty_scenarios,
+                                                args.workers, data, results)) for ph in args.phantoms]
     stamps = results / "beyond" / ".stamps"
     stamps.mkdir(parents=True, exist_ok=True)
     source = source_fingerprint()
     t_all = time.perf_counter()
     timings = []
-    for k, group in enumerate(groups):
+    for phantom, group in groups:
         rc, done = run_stages(group, stamps, source, args.force)
         timings += done
         if rc != 0:
             return rc
-        if k > 0 and args.drop_perturbed:
-            _drop_perturbed(data / f"{args.phantoms[k - 1]}.h5", args.uncertainty)
+        if phantom is not None and args.drop_perturbed:
+            _drop_perturbed(data / f"{phantom}.h5", args.uncertainty)
 
     from .core.atomic import write_frame_atomic
     from .core.errors import IpaoError

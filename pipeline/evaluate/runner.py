@@ -85,6 +85,15 @@ MOTIONS = ("study", "irregular", "recorded")
 TIMINGS = ("nominal", "uncertain")
 
 
+def model_error_names(variant: IpaoVariant | None) -> tuple[str, ...]:
+    """The canonical names of the error scenarios an IPAO variant's layer problem averages over
+    (its ``model_errors``); ``()`` for the study's controller or no variant."""
+    if variant is None or not variant.model_errors:
+        return ()
+    from ..dose.uncertainty import scenario_list
+    return tuple(s.name for s in scenario_list(variant.model_errors))
+
+
 @dataclass(frozen=True)
 class RunSpec:
     """Everything a worker needs to evaluate scenarios (small and picklable)."""
@@ -119,10 +128,7 @@ class RunSpec:
     def model_errors(self) -> tuple[str, ...]:
         """The error scenarios IPAO's controller averages its objective over (besides the
         nominal dose): its variant's ``model_errors``, canonical names."""
-        if self.variant is None or not self.variant.model_errors:
-            return ()
-        from ..dose.uncertainty import scenario_list
-        return tuple(s.name for s in scenario_list(self.variant.model_errors))
+        return model_error_names(self.variant)
 
     @property
     def ipao_start(self) -> str:
